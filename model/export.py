@@ -62,7 +62,12 @@ class _TupleOutputs(torch.nn.Module):
             map_attr,
             map_mask,
         )
-        return tuple(out[n] for n in OUTPUT_NAMES)
+        return tuple(out[n] for n in OUTPUT_NAMES if n in out)
+
+
+def output_names(cfg: ModelConfig) -> list[str]:
+    """The ONNX outputs of a model of this config (no `conflict_logit` without a conflict head)."""
+    return [n for n in OUTPUT_NAMES if n != "conflict_logit" or cfg.use_conflict_head]
 
 
 def example_inputs(
@@ -113,6 +118,7 @@ def export_onnx(
     polyline_points: int | None = None,
     write_card: bool = True,
     extra_card: dict[str, Any] | None = None,
+    training_recordings: list[str] | None = None,
 ) -> Path:
     """Export `model` (eval mode) to `out` with `riskscreen.*` metadata; returns the path.
 
@@ -135,7 +141,7 @@ def export_onnx(
         dynamo=True,
         opset_version=OPSET,
         input_names=list(INPUT_NAMES),
-        output_names=list(OUTPUT_NAMES),
+        output_names=output_names(cfg),
         dynamic_shapes=_dynamic_shapes(),
         external_data=False,
         verbose=False,
@@ -151,16 +157,46 @@ def export_onnx(
         "version": __version__,
         "training_data": training_data,
         "metrics": json.dumps(metrics or {}, sort_keys=True),
+        "training_recordings": json.dumps(sorted(training_recordings or [])),
     }
-    del proto.metadata_props[:]
-    for key, value in meta.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = METADATA_PREFIX + key, value
+    set_metadata(proto, meta)
     onnx.checker.check_model(proto)
     onnx.save(proto, str(out))
     if write_card:
         write_model_card(out, meta, extra_card or {})
     return out
+
+
+def set_metadata(proto, meta: dict[str, str]) -> None:
+    """Replace the `riskscreen.*` metadata_props of an ONNX ModelProto by `meta` (prefix added)."""
+    del proto.metadata_props[:]
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = METADATA_PREFIX + key, value
+
+
+def update_metadata(onnx_path: str | Path, updates: dict[str, str], extra_card: dict[str, Any]) -> Path:
+    """Add or change metadata keys of an exported file in place and rewrite its model card
+    (the file's sha256 changes with its metadata)."""
+    import onnx
+
+    path = Path(onnx_path)
+    proto = onnx.load(str(path))
+    meta = {p.key[len(METADATA_PREFIX):]: p.value for p in proto.metadata_props
+            if p.key.startswith(METADATA_PREFIX)}
+    meta.update(updates)
+    set_metadata(proto, meta)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    onnx.save(proto, str(tmp))
+    os.replace(tmp, path)
+    card = path.with_name(path.stem + ".card.json")
+    old_extra = {}
+    if card.is_file():
+        known = {"name", "file", "sha256", "size_bytes", "created_utc", "version", "preset", "model_config",
+                 "feature_config", "training_data", "metrics", "onnx_opset", "inputs", "outputs"}
+        old_extra = {k: v for k, v in json.loads(card.read_text()).items() if k not in known}
+    write_model_card(path, meta, {**old_extra, **extra_card})
+    return path
 
 
 def write_model_card(onnx_path: Path, meta: dict[str, str], extra: dict[str, Any]) -> tuple[Path, Path]:
@@ -179,7 +215,7 @@ def write_model_card(onnx_path: Path, meta: dict[str, str], extra: dict[str, Any
         "metrics": json.loads(meta["metrics"]),
         "onnx_opset": OPSET,
         "inputs": list(INPUT_NAMES),
-        "outputs": list(OUTPUT_NAMES),
+        "outputs": output_names(ModelConfig(**json.loads(meta["model_config"]))),
         **extra,
     }
     jpath = onnx_path.with_name(onnx_path.stem + ".card.json")
@@ -194,8 +230,11 @@ def write_model_card(onnx_path: Path, meta: dict[str, str], extra: dict[str, Any
         f"- created: {card['created_utc']}",
         f"- training data: {card['training_data'] or 'none (untrained)'}",
     ]
+    sections = ("training_curve", "training_recordings", "combiner")
     for key, value in extra.items():
-        lines.append(f"- {key}: {value}")
+        if key not in sections:
+            lines.append(f"- {key}: {value}")
+    lines += _card_sections(extra)
     lines += ["", "## Metrics", ""]
     if card["metrics"]:
         lines += ["| metric | value |", "|---|---|"]
@@ -219,6 +258,30 @@ def write_model_card(onnx_path: Path, meta: dict[str, str], extra: dict[str, Any
     ]
     mpath.write_text("\n".join(lines))
     return jpath, mpath
+
+
+def _card_sections(extra: dict[str, Any]) -> list[str]:
+    """Markdown of the card's long entries: the training curve, the fused-score combiner, the
+    training recordings (which `riskscreen screen` warns about)."""
+    lines: list[str] = []
+    curve = extra.get("training_curve") or []
+    if curve:
+        cols = [c for c in ("epoch", "step", "train_loss", "val_minJointADE", "val_minJointFDE",
+                            "val_conflict_auc", "val_conflict_ap", "elapsed_seconds") if c in curve[0]]
+        lines += ["", "## Training curve (dev files)", "", "| " + " | ".join(cols) + " |",
+                  "|" + "---|" * len(cols)]
+        lines += ["| " + " | ".join(str(r.get(c, "")) for c in cols) + " |" for r in curve]
+    comb = extra.get("combiner")
+    if comb:
+        lines += ["", "## Fused scenario score", "", f"fitted on: {comb.get('fitted_on', '?')}", "",
+                  "| feature | mean | scale | weight |", "|---|---|---|---|"]
+        lines += [f"| {f} | {m:.4g} | {sc:.4g} | {w:.4g} |" for f, m, sc, w in
+                  zip(comb["features"], comb["mean"], comb["scale"], comb["weights"], strict=True)]
+        lines += ["", f"bias {comb['bias']:.4g}"]
+    recs = extra.get("training_recordings") or []
+    if recs:
+        lines += ["", f"## Training recordings ({len(recs)} files: train + dev)", "", ", ".join(recs)]
+    return lines
 
 
 def read_metadata(onnx_path: str | Path) -> dict[str, str]:
@@ -247,13 +310,37 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[RiskPr
     return model.eval(), ckpt
 
 
+def training_curve(checkpoint: str | Path) -> list[dict[str, Any]]:
+    """The per-epoch rows of `metrics.csv` beside a checkpoint (empty when there is none)."""
+    import csv
+
+    path = Path(checkpoint).with_name("metrics.csv")
+    if not path.is_file():
+        return []
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    keep = ("epoch", "step", "train_loss", "train_traj", "train_risk", "train_mode", "train_conflict",
+            "val_minJointADE", "val_minJointFDE", "val_risk_mae", "val_conflict_auc", "val_conflict_ap",
+            "elapsed_seconds")
+
+    def num(v: str) -> Any:
+        try:
+            return round(float(v), 5)
+        except ValueError:
+            return v
+
+    return [{k: num(r[k]) for k in keep if r.get(k) not in (None, "")} for r in rows]
+
+
 def export_checkpoint(checkpoint: str | Path, out: str | Path) -> Path:
-    """`riskscreen export`: checkpoint -> ONNX + model card."""
+    """`riskscreen export`: checkpoint -> ONNX + model card (training curve and recordings listed)."""
     model, ckpt = load_checkpoint(checkpoint)
     extra = {
         "checkpoint": Path(checkpoint).name,
         "trained_steps": ckpt.get("step", 0),
         "trained_epochs": ckpt.get("epoch", 0),
+        "training_curve": training_curve(checkpoint),
+        "training_recordings": list(ckpt.get("training_recordings", [])),
     }
     if ckpt.get("command"):
         extra["command"] = ckpt["command"]
@@ -265,6 +352,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path) -> Path:
         training_data=ckpt.get("training_data", ""),
         metrics=ckpt.get("metrics", {}),
         extra_card=extra,
+        training_recordings=list(ckpt.get("training_recordings", [])),
     )
 
 
@@ -332,5 +420,6 @@ def onnx_session(path: str | Path, threads: int = 1):
 
 
 def run_onnx(session, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    outs = session.run(list(OUTPUT_NAMES), {n: features[n] for n in INPUT_NAMES})
-    return dict(zip(OUTPUT_NAMES, outs, strict=True))
+    names = [o.name for o in session.get_outputs()]
+    outs = session.run(names, {n: features[n] for n in INPUT_NAMES})
+    return dict(zip(names, outs, strict=True))

@@ -56,10 +56,15 @@ FEATURE_NAMES: tuple[str, ...] = (
 )
 """Network input names (ONNX input names), in this order."""
 
-OUTPUT_NAMES: tuple[str, ...] = ("traj", "risk", "mode_logits")
+OUTPUT_NAMES: tuple[str, ...] = ("traj", "risk", "mode_logits", "conflict_logit")
 """Network output names (ONNX output names, keys of the torch model's output dict), in this order."""
 
+REQUIRED_OUTPUT_NAMES: tuple[str, ...] = ("traj", "risk", "mode_logits")
+"""Outputs every servable model has; models exported before the conflict head lack `conflict_logit`."""
+
 AGENT_HIST_CHANNELS: int = 6  # x, y, vx, vy, cos dh, sin dh
+AGENT_ATTR_DIM: int = 2 + len(AGENT_TYPES)  # length, width, one-hot agent type
+MAP_ATTR_DIM: int = len(POLYLINE_TYPES)  # one-hot polyline type
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +143,7 @@ class SceneFrame:
     num_polylines: int  # polylines kept after cropping/selection
     padded_agents: int  # N of the batch arrays
     padded_polylines: int  # M of the batch arrays
+    segment: Segment | None = None  # the validated segment (histories, sizes, types: for the decoder)
 
 
 class FeatureBatch(Mapping):
@@ -460,7 +466,7 @@ def _segment_arrays(seg: Segment, cfg: FeatureConfig) -> tuple[dict[str, np.ndar
     hist = np.concatenate([local_xy, local_v, np.cos(dh)[..., None], np.sin(dh)[..., None]], axis=-1)
     hist = np.where(seg.valid[..., None], hist, 0.0)
     scene_pose = np.concatenate([pose[:, :2] - origin, wrap_angle(pose[:, 2:3])], axis=-1)
-    attr = np.zeros((n, 2 + len(AGENT_TYPES)))
+    attr = np.zeros((n, AGENT_ATTR_DIM))
     attr[:, 0], attr[:, 1] = seg.length, seg.width
     for i, t in enumerate(seg.agent_types):
         attr[i, 2 + AGENT_TYPES.index(t)] = 1.0
@@ -474,7 +480,7 @@ def _segment_arrays(seg: Segment, cfg: FeatureConfig) -> tuple[dict[str, np.ndar
     pose_m = pose_at_middle(pts, off, idx_m, np.zeros(m), totals, arc)
     map_points = to_local(res, pose_m)
     map_pose = np.concatenate([pose_m[:, :2] - origin, pose_m[:, 2:]], axis=-1)
-    map_attr = np.zeros((m, len(POLYLINE_TYPES)))
+    map_attr = np.zeros((m, MAP_ATTR_DIM))
     map_attr[idx_m, [POLYLINE_TYPES.index(t) for t in kept_types]] = 1.0
     arrays = {
         "agent_hist": hist,
@@ -497,6 +503,7 @@ def _segment_arrays(seg: Segment, cfg: FeatureConfig) -> tuple[dict[str, np.ndar
         num_polylines=m,
         padded_agents=0,
         padded_polylines=0,
+        segment=seg,
     )
     del h
     return arrays, frame
@@ -533,11 +540,11 @@ def build_features(
         "agent_hist": np.zeros((b, n, h, AGENT_HIST_CHANNELS), np.float32),
         "agent_hist_mask": np.zeros((b, n, h), bool),
         "agent_pose": np.zeros((b, n, 3), np.float32),
-        "agent_attr": np.zeros((b, n, 2 + len(AGENT_TYPES)), np.float32),
+        "agent_attr": np.zeros((b, n, AGENT_ATTR_DIM), np.float32),
         "agent_mask": np.zeros((b, n), bool),
         "map_points": np.zeros((b, m, p, 2), np.float32),
         "map_pose": np.zeros((b, m, 3), np.float32),
-        "map_attr": np.zeros((b, m, len(POLYLINE_TYPES)), np.float32),
+        "map_attr": np.zeros((b, m, MAP_ATTR_DIM), np.float32),
         "map_mask": np.zeros((b, m), bool),
     }
     for i, (a, f) in enumerate(zip(per, frames, strict=True)):
@@ -565,7 +572,9 @@ def build_targets(
     `future_valid (N, F)` and `future_risk (N, F)` in label units (NaN = unknown), agents in the
     same order as the segment. Returns float32 `target_traj [B, N, F, 2]` (each agent's own frame,
     as `agent_hist`), bool `target_valid [B, N, F]` (observed future of a real agent), float32
-    `target_risk [B, N, F]` (target space, 0 where unknown) and bool `target_risk_valid [B, N, F]`.
+    `target_risk [B, N, F]` (target space, 0 where unknown), bool `target_risk_valid [B, N, F]`,
+    float32 `target_conflict [B, N]` (1 = in a conflicting pair; from a Window's `conflict_agents()`
+    or a mapping's `conflict_agents`) and bool `target_conflict_valid [B, N]` (real agent, known).
     """
     if len(futures) != len(frames):
         raise ValueError(f"build_targets: {len(futures)} futures for {len(frames)} frames")
@@ -575,6 +584,8 @@ def build_targets(
     valid = np.zeros((b, n, f_len), bool)
     risk = np.zeros((b, n, f_len), np.float32)
     risk_valid = np.zeros((b, n, f_len), bool)
+    conflict = np.zeros((b, n), np.float32)
+    conflict_valid = np.zeros((b, n), bool)
     for i, (fut, fr) in enumerate(zip(futures, frames, strict=True)):
         xy, fv, fr_risk = (
             _get(fut, "future_xy"),
@@ -593,7 +604,22 @@ def build_targets(
         rv = v & np.isfinite(fr_risk)
         risk[i, :k] = np.where(rv, risk_to_target(np.where(rv, fr_risk, 0.0), cfg), 0.0)
         risk_valid[i, :k] = rv
-    return {"target_traj": traj, "target_valid": valid, "target_risk": risk, "target_risk_valid": risk_valid}
+        agents = _conflict_agents(fut)
+        if agents is not None:
+            conflict[i, :k] = agents
+            conflict_valid[i, :k] = fr.agent_valid
+    return {"target_traj": traj, "target_valid": valid, "target_risk": risk, "target_risk_valid": risk_valid,
+            "target_conflict": conflict, "target_conflict_valid": conflict_valid}
+
+
+def _conflict_agents(item: Any) -> np.ndarray | None:
+    """(N,) bool conflict-head target of one future, or None when it carries none."""
+    if isinstance(item, Mapping):
+        value = item.get("conflict_agents")
+    else:
+        method = getattr(item, "conflict_agents", None)
+        value = method() if callable(method) else method
+    return None if value is None else np.asarray(value, dtype=bool)
 
 
 def softmax(logits: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -610,23 +636,38 @@ def decode_outputs(
     mode_logits: np.ndarray | None = None,
     top_k: int | None = None,
     cfg: FeatureConfig | None = None,
+    combiner: Any = None,
+    conflict_logit: np.ndarray | None = None,
 ) -> list[dict[str, Any]]:
     """Network outputs -> one result per segment, in the input's coordinates and label units.
 
-    `traj` may be the outputs mapping {"traj", "risk", "mode_logits"} instead of three arrays.
-    Per segment: `id`, `score` (scenario score = max over real agents and future steps of the
-    mode-probability-weighted risk, 0.0 with no real agent), `modes` (the joint mode indices kept,
-    most probable first) and `agents`: for every input agent, in input order, `id`, `valid`
-    (real agent at the last history frame), `risk` (F,) float64 (probability-weighted over all K
-    modes, label units), `trajectories` (k, F, 2) float64 in the input frame for the top-k modes,
-    `probabilities` (k,) float64 (softmax over all K joint modes, so they sum to <= 1).
+    `traj` may be the outputs mapping {"traj", "risk", "mode_logits"[, "conflict_logit"]} instead of
+    the arrays. `combiner` is the model's fitted `model.fusion.Combiner` (None: `fusion.UNFITTED`).
+    Per segment: `id`; `conflict_probability` (the combiner's probability of a FLUID conflict in
+    the future, from `features`) and `score` (the same number: the scenario score); `calibrated`
+    (False without a fitted combiner); `features` (the fusion inputs, `model.fusion`); `risk_peak`
+    (max over real agents and steps of the mode-weighted risk, the old scenario score);
+    `conflict_max` (largest per-agent conflict probability); `pred_conflict`, `pred_inv_ttc`
+    (predicted-future SSMs, `model.future_ssm`); the explanation `driver` (agent id),
+    `counterpart` (agent id, "" when no partner closes) and `peak_t_s` (s after the last history
+    frame); `modes` (joint mode indices kept, most probable first) and `agents`: for every input
+    agent, in input order, `id`, `valid` (real agent at the last history frame), `risk` (F,)
+    float64 (probability-weighted over all K modes, label units), `conflict_probability` (the
+    conflict head's; without one, the predicted-future probability), `trajectories` (k, F, 2)
+    float64 in the input frame for the top-k modes, `probabilities` (k,) float64 (softmax over all
+    K joint modes, so they sum to <= 1). Segments need their `SceneFrame.segment` (build_features
+    sets it) for the predicted-future and last-frame measures.
     """
+    from model.fusion import UNFITTED, capped_inverse_ttc, segment_features
+
     if isinstance(traj, Mapping):
         outputs = traj
-        traj, risk, mode_logits = (outputs[n] for n in OUTPUT_NAMES)
+        traj, risk, mode_logits = (outputs[n] for n in REQUIRED_OUTPUT_NAMES)
+        conflict_logit = outputs.get("conflict_logit", conflict_logit)
     if risk is None or mode_logits is None:
         raise ValueError("decode_outputs: risk and mode_logits are required")
     cfg = cfg or FeatureConfig()
+    combiner = combiner or UNFITTED
     traj = np.asarray(traj, dtype=np.float64)
     risk = np.asarray(risk, dtype=np.float64)
     probs = softmax(mode_logits, axis=-1)
@@ -636,29 +677,95 @@ def decode_outputs(
             f"decode_outputs: shapes traj {traj.shape}, risk {risk.shape}, mode_logits {probs.shape} "
             f"do not match {len(frames)} frames"
         )
+    head = None
+    if conflict_logit is not None:
+        head = 1.0 / (1.0 + np.exp(-np.asarray(conflict_logit, dtype=np.float64)))
+        if head.shape != (b, n_pad):
+            raise ValueError(f"decode_outputs: conflict_logit shape {head.shape}, expected {(b, n_pad)}")
     k = k_all if top_k is None else max(1, min(int(top_k), k_all))
+    every = [to_global(traj[i, :fr.num_agents], fr.agent_pose[:, None, :]) if fr.num_agents
+             else np.zeros((0, k_all, traj.shape[3], 2)) for i, fr in enumerate(frames)]  # (n, K, F, 2)
+    ssms = _future_measures(frames, every, probs, cfg)
+    last_ttc = _last_frame_ttc(frames)
     results = []
     for i, fr in enumerate(frames):
         order = np.argsort(-probs[i], kind="stable")[:k]
         n = fr.num_agents
         risk_units = target_to_risk(risk[i, :n], cfg)  # (n, K, F)
         weighted = np.einsum("k,nkf->nf", probs[i], risk_units)
-        glob = (
-            to_global(traj[i, :n][:, order], fr.agent_pose[:, None, :])
-            if n
-            else np.zeros((0, k, traj.shape[3], 2))
-        )
+        glob = every[i][:, order]
         real = fr.agent_valid
-        score = float(weighted[real].max()) if real.any() and weighted.size else 0.0
+        ssm = ssms[i]
+        agent_conflict = head[i, :n] if head is not None else ssm.agent_conflict
+        risk_peak = float(weighted[real].max()) if real.any() and weighted.size else 0.0
+        conflict_max = float(agent_conflict[real].max()) if real.any() else 0.0
+        last_inv = float(capped_inverse_ttc(last_ttc[i]).max()) if n else 0.0
+        feats = segment_features(risk_peak, conflict_max, ssm.conflict_probability, ssm.inv_ttc, last_inv)
+        probability = combiner.probability(feats) if real.any() else 0.0  # no agent, no conflict
+        driver, counterpart, peak = _explain(fr, real, weighted, agent_conflict, ssm, cfg)
         agents = [
             {
                 "id": fr.agent_ids[a],
                 "valid": bool(real[a]),
                 "risk": weighted[a],
+                "conflict_probability": float(agent_conflict[a]) if real[a] else 0.0,
                 "trajectories": glob[a],
                 "probabilities": probs[i, order],
             }
             for a in range(n)
         ]
-        results.append({"id": fr.segment_id, "score": score, "modes": order, "agents": agents})
+        results.append({
+            "id": fr.segment_id, "score": probability, "conflict_probability": probability,
+            "calibrated": bool(combiner.calibrated), "features": feats, "risk_peak": risk_peak,
+            "conflict_max": conflict_max, "pred_conflict": ssm.conflict_probability,
+            "pred_inv_ttc": ssm.inv_ttc, "driver": driver, "counterpart": counterpart, "peak_t_s": peak,
+            "modes": order, "agents": agents,
+        })
     return results
+
+
+def _future_measures(frames: Sequence[SceneFrame], every: list[np.ndarray], probs: np.ndarray,
+                     cfg: FeatureConfig) -> list:
+    """Predicted-future SSMs of every segment (all K modes) in one pass; empty without a segment."""
+    from model.future_ssm import FutureSSM, future_ssm_batch
+
+    e_i, e_f = np.zeros(0, np.int64), np.zeros(0)
+    out = [FutureSSM(0.0, 0.0, np.zeros(fr.num_agents), e_i, e_i, e_f, e_f, e_f) for fr in frames]
+    todo = [i for i, fr in enumerate(frames) if fr.segment is not None and fr.num_agents >= 2]
+    done = future_ssm_batch([(frames[i].segment, every[i], probs[i], frames[i].agent_valid) for i in todo],
+                            cfg.dt)
+    for i, m in zip(todo, done, strict=True):
+        out[i] = m
+    return out
+
+
+def _last_frame_ttc(frames: Sequence[SceneFrame]) -> list[np.ndarray]:
+    """Last-history-frame TTC of every agent of every segment (inf without a segment)."""
+    from model.fusion import last_frame_ttc
+
+    out = [np.full(fr.num_agents, np.inf) for fr in frames]
+    todo = [i for i, fr in enumerate(frames) if fr.segment is not None]
+    for i, v in zip(todo, last_frame_ttc([frames[i].segment for i in todo],
+                                         [frames[i].agent_valid for i in todo]), strict=True):
+        out[i] = v
+    return out
+
+
+def _explain(fr: SceneFrame, real: np.ndarray, weighted: np.ndarray, agent_conflict: np.ndarray, ssm,
+             cfg: FeatureConfig) -> tuple[str, str, float]:
+    """(driver, counterpart, peak_t_s): the agent most likely in a conflict (ties: highest risk
+    peak), the partner of its most conflict-prone predicted pair, and when that pair's TTC is
+    smallest (else when the driver's predicted risk peaks)."""
+    idx = np.flatnonzero(real)
+    if idx.size == 0:
+        return "", "", math.nan
+    evidence = np.maximum(agent_conflict[idx], ssm.agent_conflict[idx])
+    peaks = weighted[idx].max(axis=1) if weighted.size else np.zeros(idx.size)
+    d = int(idx[np.lexsort((-peaks, -evidence))[0]])
+    p = ssm.best_pair(involving=d)
+    if p is not None:
+        other = int(ssm.pair_b[p]) if int(ssm.pair_a[p]) == d else int(ssm.pair_a[p])
+        peak = float(ssm.pair_peak_t_s[p])
+        return fr.agent_ids[d], fr.agent_ids[other], peak
+    step = int(np.argmax(weighted[d])) if weighted.shape[1] else 0
+    return fr.agent_ids[d], "", float((step + 1) * cfg.dt)

@@ -2,8 +2,10 @@
 
 Dense padded tensors with boolean masks only, so the whole graph exports to ONNX. Inputs are the
 feature arrays of `model.features.build_features` (names fixed in docs/ARCHITECTURE.md); outputs are
-`traj [B, N, K, F, 2]` (each agent's own frame), `risk [B, N, K, F]` (risk target space) and
-`mode_logits [B, K]` (joint modes shared by all agents of a scene).
+`traj [B, N, K, F, 2]` (each agent's own frame), `risk [B, N, K, F]` (risk target space),
+`mode_logits [B, K]` (joint modes shared by all agents of a scene) and, unless the conflict head is
+switched off, `conflict_logit [B, N]` (per agent: logit of being in a conflicting pair within the
+future horizon).
 
 Data flow (d = hidden, per scene):
 1. Agent embedding per history step MLP([agent_hist; agent_attr]); map embedding per polyline:
@@ -11,25 +13,31 @@ Data flow (d = hidden, per scene):
 2. Temporal attention: every history step attends to the observed steps of the same agent, keys and
    values carry the relative encoding of (sender step vs receiver step). The agent token is the
    last step (always observed for a real agent).
-3. Agent-map attention, then agent-agent attention, both with relative encodings from the poses.
+3. Agent-map attention, then agent-agent attention, both with relative encodings from the poses;
+   agent pairs also encode the relative velocity and the closing speed.
 4. K learnable mode queries are added to the agent token -> one token per (agent, mode).
 5. `num_refine` cascaded refinement layers, each: agent-agent attention within the same mode
    (joint futures), historical-prediction attention (each agent-mode token attends to its own
    agent's encoded history steps, relative encoding of each step vs the current pose) and mode
    attention (the K tokens of one agent attend to each other).
 6. Decoder: Q_traj = Linear(h), F_risk = Linear(h), each plus a learned embedding per future step
-   -> F tokens per agent-mode. risk = MLP(F_risk_t). Asymmetric cross-attention: the trajectory
-   query of future step t attends to the risk features of all F future steps of the *same* agent
-   and mode (risk never attends to trajectory) -> F_c_t. traj_t = MLP([Q_traj_t; F_c_t]).
+   -> F tokens per agent-mode. The risk head's hidden layer gives the risk features F_risk_t and
+   risk_t = Linear(F_risk_t). Asymmetric cross-attention: the trajectory query of future step t
+   attends to the risk features of every `risk_key_stride`-th future step of the *same* agent and
+   mode (risk never attends to trajectory) -> F_c_t; traj_t = MLP([Q_traj_t; F_c_t]).
    With `use_risk_cross_attention=False` ("w/o attn") there is no cross-attention and the
    trajectory head sees Q_traj_t alone (input width d instead of 2d). With `cv_anchor` the head's
    output is a residual added to the constant-velocity extrapolation of the last observed
    velocity (an untrained model starts at the CV baseline; short CPU runs need that prior).
 7. Joint mode head: MLP over the mode tokens, mean over real agents -> one logit per mode.
+8. Conflict head (beside the risk head): MLP([agent token; max over modes of its risk token]).
 
 Relative encoding of a (receiver, sender) pair, from poses (x, y, cos h, sin h) and times:
 (distance, cos and sin of the sender's azimuth in the receiver's frame, cos and sin of the heading
 difference, time difference). Angles are carried as (cos, sin) so no atan2 is needed in the graph.
+Cost: the pairwise tensors (agent-agent, agent-map, history steps) are the memory-bound part, so
+each pair carries `rel_hidden` channels and the attention folds the pair projections into the
+query and the pooled weights instead of materialising per-head pair tensors (`RelAttention`).
 """
 
 from __future__ import annotations
@@ -40,7 +48,13 @@ import math
 import torch
 from torch import Tensor, nn
 
-from model.features import FEATURE_NAMES, OUTPUT_NAMES  # noqa: F401 (numpy-only; OUTPUT_NAMES re-exported)
+from model.features import (  # noqa: F401 (numpy-only; OUTPUT_NAMES re-exported)
+    AGENT_ATTR_DIM,
+    AGENT_HIST_CHANNELS,
+    FEATURE_NAMES,
+    MAP_ATTR_DIM,
+    OUTPUT_NAMES,
+)
 
 INPUT_NAMES = FEATURE_NAMES
 """Keyword arguments of `RiskPredictor.forward` = the feature builder's arrays, in this order."""
@@ -60,30 +74,37 @@ class ModelConfig:
     history_steps: int = 10  # H
     future_steps: int = 30  # F
     hist_dt: float = 0.1  # s between history steps (time differences of the relative encoding)
-    agent_hist_dim: int = 6  # per-step agent features (x, y, vx, vy, cos dh, sin dh)
-    agent_attr_dim: int = 8  # length, width + one-hot agent type (2 + len(AGENT_TYPES))
-    map_attr_dim: int = 8  # one-hot polyline type (len(POLYLINE_TYPES))
+    agent_hist_dim: int = AGENT_HIST_CHANNELS  # per-step agent features (x, y, vx, vy, cos dh, sin dh)
+    agent_attr_dim: int = AGENT_ATTR_DIM  # length, width + one-hot agent type
+    map_attr_dim: int = MAP_ATTR_DIM  # one-hot polyline type
     distance_scale: float = 50.0  # m, divides distances in the relative encoding
+    speed_scale: float = 10.0  # m/s, divides relative velocities in the agent-agent encoding
+    rel_hidden: int = 32  # width of the pairwise relative-encoding features (the memory-bound part)
+    risk_key_stride: int = 3  # the decoder's cross-attention keys: every this many future steps
     use_risk_cross_attention: bool = True  # False = the paper's "w/o attn" ablation
+    use_conflict_head: bool = True  # False = "w/o conflict head" (no conflict_logit output)
     cv_anchor: bool = True  # trajectory head predicts a residual over constant-velocity extrapolation
 
     def __post_init__(self) -> None:
         if self.hidden % self.num_heads:
             raise ValueError(f"hidden={self.hidden} must be divisible by num_heads={self.num_heads}")
-        for name in ("hidden", "num_heads", "num_modes", "history_steps", "future_steps"):
+        for name in ("hidden", "num_heads", "num_modes", "history_steps", "future_steps", "rel_hidden",
+                     "risk_key_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.risk_key_stride > self.future_steps:
+            raise ValueError(f"risk_key_stride={self.risk_key_stride} > future_steps={self.future_steps}")
         if self.num_refine < 0:
             raise ValueError(f"num_refine must be >= 0, got {self.num_refine}")
 
 
 PRESETS: dict[str, dict] = {
     # trains on 2 CPU cores in minutes per epoch on a few thousand windows
-    "small": dict(hidden=64, num_heads=4, num_modes=6, num_refine=1),
+    "small": dict(hidden=64, num_heads=4, num_modes=6, num_refine=1, rel_hidden=32),
     # the paper's size
-    "paper": dict(hidden=128, num_heads=8, num_modes=6, num_refine=3),
+    "paper": dict(hidden=128, num_heads=8, num_modes=6, num_refine=3, rel_hidden=64),
     # untrained models for fast tests of other stages (service)
-    "tiny": dict(hidden=16, num_heads=2, num_modes=6, num_refine=1),
+    "tiny": dict(hidden=16, num_heads=2, num_modes=6, num_refine=1, rel_hidden=8),
 }
 
 
@@ -110,11 +131,16 @@ def pose_from_xyh(pose: Tensor) -> Tensor:
     return torch.cat([pose[..., :2], torch.cos(pose[..., 2:3]), torch.sin(pose[..., 2:3])], dim=-1)
 
 
-def relative_features(recv: Tensor, send: Tensor, dt: Tensor | None, distance_scale: float) -> Tensor:
-    """Pairwise relative encoding inputs, [..., R, S, 6].
+def relative_features(recv: Tensor, send: Tensor, dt: Tensor | None, distance_scale: float,
+                      recv_vel: Tensor | None = None, send_vel: Tensor | None = None,
+                      speed_scale: float = 10.0) -> Tensor:
+    """Pairwise relative encoding inputs, [..., R, S, 6] (or 9 with velocities).
 
     recv [..., R, 4] and send [..., S, 4] are poses (x, y, cos h, sin h) in one common frame;
-    dt [..., R, S] or None is the sender's time minus the receiver's (s).
+    dt [..., R, S] or None is the sender's time minus the receiver's (s). With velocities
+    ([..., R|S, 2], same frame) three more: the sender's velocity relative to the receiver, in the
+    receiver's frame, and the closing speed (> 0 when the gap shrinks), all / speed_scale. Those
+    are what time-to-collision reasoning needs, and products an MLP would only approximate.
     """
     r = recv.unsqueeze(-2)  # [..., R, 1, 4]
     s = send.unsqueeze(-3)  # [..., 1, S, 4]
@@ -132,32 +158,47 @@ def relative_features(recv: Tensor, send: Tensor, dt: Tensor | None, distance_sc
     sin_dh = ss * cr - cs * sr
     if dt is None:
         dt = torch.zeros_like(dist)
-    return torch.stack([dist / distance_scale, cos_az, sin_az, cos_dh, sin_dh, dt], dim=-1)
+    parts = [dist / distance_scale, cos_az, sin_az, cos_dh, sin_dh, dt]
+    if recv_vel is not None and send_vel is not None:
+        dvx = send_vel.unsqueeze(-3)[..., 0] - recv_vel.unsqueeze(-2)[..., 0]
+        dvy = send_vel.unsqueeze(-3)[..., 1] - recv_vel.unsqueeze(-2)[..., 1]
+        lvx = cr * dvx + sr * dvy
+        lvy = -sr * dvx + cr * dvy
+        closing = -(lx * lvx + ly * lvy) / dist
+        parts += [lvx / speed_scale, lvy / speed_scale, closing / speed_scale]
+    return torch.stack(parts, dim=-1)
 
 
 class RelativeEncoding(nn.Module):
-    """MLP of the 6 relative features -> d."""
+    """First layer of the relative-encoding MLP: ReLU(LN(Linear(features))) -> rel_hidden channels.
 
-    def __init__(self, d: int) -> None:
+    Its second (linear) layer is folded into the attention's key and value projections
+    (`RelAttention`), which then never materialise a [pairs, d] tensor per projection.
+    """
+
+    def __init__(self, d_in: int, d_rel: int) -> None:
         super().__init__()
-        self.net = mlp(6, d, d)
+        self.lin = nn.Linear(d_in, d_rel)
+        self.norm = nn.LayerNorm(d_rel)
 
     def forward(self, rel: Tensor) -> Tensor:
-        return self.net(rel)
+        return torch.relu(self.norm(self.lin(rel)))
 
 
 class RelAttention(nn.Module):
     """Multi-head attention with a per-pair relative embedding added to keys and values.
 
-    recv [*, R, d], send [*, S, d], rel [*, R, S, d] (or None), mask [*, R, S] bool (True = may
-    attend; None = all). Fully masked rows give a zero update (no NaN): scores of masked pairs are a finite
-    large negative and weights are multiplied by the mask after the softmax. Pre-norm residual
-    block followed by a feed-forward block.
+    recv [*, R, d], send [*, S, d], rel [*', R|1, S, c] (the `RelativeEncoding` features, or None),
+    mask [*, R, S] bool (True = may attend; None = all). The key and value terms of a pair are
+    k_rel(rel) and v_rel(rel); instead of building those [*, R, S, d] tensors, the query is
+    projected into the c relative channels (q . k_rel(u) = (k_rel^T q) . u) and the attention
+    weights pool u before v_rel (sum_s w_s v_rel(u_s) = v_rel(sum_s w_s u_s)): the same numbers,
+    with one [*, R, S, c] tensor instead of five [*, h, R, S, dh] ones. Fully masked rows give a
+    zero update (no NaN). Pre-norm residual block followed by a feed-forward block.
     """
 
-    def __init__(
-        self, d: int, heads: int, dropout: float, self_attention: bool = False, block: bool = True
-    ) -> None:
+    def __init__(self, d: int, heads: int, dropout: float, self_attention: bool = False,
+                 block: bool = True, d_rel: int | None = None) -> None:
         super().__init__()
         self.block = block  # False: return the attention update alone (no residual, no feed-forward)
         self.h = heads
@@ -167,24 +208,28 @@ class RelAttention(nn.Module):
         self.q = nn.Linear(d, d)
         self.k = nn.Linear(d, d)
         self.v = nn.Linear(d, d)
-        self.k_rel = nn.Linear(d, d, bias=False)
-        self.v_rel = nn.Linear(d, d, bias=False)
+        self.d_rel = d_rel
+        if d_rel is not None:
+            self.k_rel = nn.Linear(d_rel, d, bias=False)
+            self.v_rel = nn.Linear(d_rel, d, bias=False)
         self.out = nn.Linear(d, d)
         self.drop = nn.Dropout(dropout)
         if block:
             self.ff_norm = nn.LayerNorm(d)
             self.ff = nn.Sequential(nn.Linear(d, 4 * d), nn.ReLU(), nn.Dropout(dropout), nn.Linear(4 * d, d))
 
+    def _heads(self, x: Tensor) -> Tensor:
+        return x.unflatten(-1, (self.h, self.dh)).transpose(-2, -3)  # [*, h, n, dh]
+
     def forward(self, recv: Tensor, send: Tensor, rel: Tensor | None, mask: Tensor | None) -> Tensor:
-        # head-major layout [*, h, R|S, dh]; node terms by matmul, pair terms only where rel exists
-        q = self.q(self.norm_q(recv)).unflatten(-1, (self.h, self.dh)).transpose(-2, -3)
+        q = self._heads(self.q(self.norm_q(recv)))
         sn = self.norm_kv(send)
-        k = self.k(sn).unflatten(-1, (self.h, self.dh)).transpose(-2, -3)
-        v = self.v(sn).unflatten(-1, (self.h, self.dh)).transpose(-2, -3)
+        k, v = self._heads(self.k(sn)), self._heads(self.v(sn))
         scores = q @ k.transpose(-1, -2)  # [*, h, R, S]
-        if rel is not None:  # rel [*', R|1, S, d] -> [*', h, R|1, S, dh]
-            kr = self.k_rel(rel).unflatten(-1, (self.h, self.dh)).movedim(-2, -4)
-            scores = scores + (q.unsqueeze(-2) * kr).sum(-1)
+        if rel is not None:
+            wk = self.k_rel.weight.reshape(self.h, self.dh, -1)  # [h, dh, c]
+            qk = (q @ wk).movedim(-3, -1)  # [*, R, c, h]
+            scores = scores + (rel @ qk).movedim(-1, -3)  # [*, R, S, h] -> [*, h, R, S]
         scores = scores / math.sqrt(self.dh)
         if mask is not None:
             m = mask.unsqueeze(-3)  # [*, 1, R, S]
@@ -192,12 +237,12 @@ class RelAttention(nn.Module):
             w = torch.softmax(scores, dim=-1) * m.to(scores.dtype)
         else:
             w = torch.softmax(scores, dim=-1)
-        upd = (
-            w @ v
-        )  # (dropout on the update, not on the weights: cheaper, same regularising role)  # [*, h, R, dh]
+        upd = w @ v  # [*, h, R, dh] (dropout on the update, not on the weights: cheaper, same role)
         if rel is not None:
-            vr = self.v_rel(rel).unflatten(-1, (self.h, self.dh)).movedim(-2, -4)
-            upd = upd + (w.unsqueeze(-1) * vr).sum(-2)
+            # [*, R, h, S] @ [*, R|1, S, c] -> [*, h, R, c]
+            pooled = (w.movedim(-3, -2) @ rel).movedim(-2, -3)
+            wv = self.v_rel.weight.reshape(self.h, self.dh, -1).transpose(-1, -2)  # [h, c, dh]
+            upd = upd + pooled @ wv
         update = self.drop(self.out(upd.transpose(-2, -3).flatten(-2)))
         if not self.block:
             return update
@@ -208,32 +253,47 @@ class RelAttention(nn.Module):
 class RiskCrossAttention(nn.Module):
     """Asymmetric cross-attention of the decoder: F_c = Attn(Q_traj, F_risk, F_risk).
 
-    The query of future step t of one agent-mode is Q_traj_t = q_tok + e_t; keys and values are
-    F_risk_s = r_tok + e'_s over the F future steps s of the *same* agent-mode (full, not causal:
-    a risk later in the horizon may shape the path earlier). Because both are a per-token term plus
-    a per-step embedding, the q/k/v projections are applied to each part separately (linear, so
-    identical to projecting the sum) instead of to all F steps: F times fewer multiply-adds.
+    The query of future step t of one agent-mode is Q_traj_t = q_tok + e_t; keys and values are the
+    risk head's hidden features F_risk_s (nonlinear in the risk token and the step, so the
+    attention sees real risk content) at every `stride`-th future step s of the *same* agent-mode
+    (full, not causal: a risk later in the horizon may shape the path earlier). Risk never attends
+    to trajectory. The query projection is applied to the token and the step embedding separately
+    (linear, so identical to projecting their sum) instead of to all F steps.
     """
 
-    def __init__(self, d: int, heads: int, dropout: float) -> None:
+    def __init__(self, d: int, heads: int, dropout: float, stride: int) -> None:
         super().__init__()
-        self.h, self.dh = heads, d // heads
+        self.h, self.dh, self.stride = heads, d // heads, stride
         self.q = nn.Linear(d, d)
         self.k = nn.Linear(d, d)
         self.v = nn.Linear(d, d)
         self.out = nn.Linear(d, d)
         self.drop = nn.Dropout(dropout)
 
-    def _project(self, lin: nn.Linear, tok: Tensor, emb: Tensor) -> Tensor:
-        x = lin(tok).unsqueeze(-2) + emb @ lin.weight.t()  # [B, N, K, F, d]
-        return x.unflatten(-1, (self.h, self.dh)).transpose(-2, -3)  # [B, N, K, h, F, dh]
+    def _heads(self, x: Tensor) -> Tensor:
+        return x.unflatten(-1, (self.h, self.dh)).transpose(-2, -3)  # [B, N, K, h, steps, dh]
 
-    def forward(self, q_tok: Tensor, q_emb: Tensor, r_tok: Tensor, r_emb: Tensor) -> Tensor:
-        q = self._project(self.q, q_tok, q_emb)
-        k = self._project(self.k, r_tok, r_emb)
-        v = self._project(self.v, r_tok, r_emb)
+    def forward(self, q_tok: Tensor, q_emb: Tensor, risk_features: Tensor) -> Tensor:
+        q = self._heads(self.q(q_tok).unsqueeze(-2) + q_emb @ self.q.weight.t())
+        keys = risk_features[..., self.stride - 1 :: self.stride, :]  # [B, N, K, F / stride, d]
+        k, v = self._heads(self.k(keys)), self._heads(self.v(keys))
         w = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(self.dh), dim=-1)
         return self.drop(self.out((w @ v).transpose(-2, -3).flatten(-2)))  # [B, N, K, F, d]
+
+
+class RiskHead(nn.Module):
+    """risk_t = Linear(F_risk_t), F_risk_t = ReLU(LN(W (r_tok + e_t))): the hidden F_risk is
+    shared with the cross-attention; W is applied to the token and the step embedding apart."""
+
+    def __init__(self, d: int) -> None:
+        super().__init__()
+        self.lin = nn.Linear(d, d)
+        self.norm = nn.LayerNorm(d)
+        self.out = nn.Linear(d, 1)
+
+    def forward(self, r_tok: Tensor, emb: Tensor) -> tuple[Tensor, Tensor]:
+        hidden = torch.relu(self.norm(self.lin(r_tok).unsqueeze(-2) + emb @ self.lin.weight.t()))
+        return self.out(hidden).squeeze(-1), hidden  # [B, N, K, F], [B, N, K, F, d]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -247,31 +307,33 @@ class RiskPredictor(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        d, h, p = cfg.hidden, cfg.num_heads, cfg.dropout
+        d, h, p, c = cfg.hidden, cfg.num_heads, cfg.dropout, cfg.rel_hidden
         self.agent_embed = mlp(cfg.agent_hist_dim + cfg.agent_attr_dim, d, d)
         self.point_embed = mlp(2 + 2, d, d)  # point (x, y) and direction to the next point
         self.map_attr_embed = mlp(cfg.map_attr_dim, d, d)
         self.map_fuse = mlp(2 * d, d, d)
-        self.rel_temporal = RelativeEncoding(d)
-        self.rel_map = RelativeEncoding(d)
-        self.rel_agent = RelativeEncoding(d)
-        self.rel_hist = RelativeEncoding(d)
-        self.temporal_attn = RelAttention(d, h, p, self_attention=True)
-        self.map_attn = RelAttention(d, h, p)
-        self.agent_attn = RelAttention(d, h, p, self_attention=True)
+        self.rel_temporal = RelativeEncoding(6, c)
+        self.rel_map = RelativeEncoding(6, c)
+        self.rel_agent = RelativeEncoding(9, c)  # with relative velocity and closing speed
+        self.rel_hist = RelativeEncoding(6, c)
+        self.temporal_attn = RelAttention(d, h, p, self_attention=True, d_rel=c)
+        self.map_attn = RelAttention(d, h, p, d_rel=c)
+        self.agent_attn = RelAttention(d, h, p, self_attention=True, d_rel=c)
         # N(0, 1) like nn.Embedding: distinct modes from the start, so winner-takes-all can split them
         self.mode_queries = nn.Parameter(torch.randn(cfg.num_modes, d))
-        self.refine_agent = nn.ModuleList(RelAttention(d, h, p, True) for _ in range(cfg.num_refine))
-        self.refine_hist = nn.ModuleList(RelAttention(d, h, p) for _ in range(cfg.num_refine))
+        self.refine_agent = nn.ModuleList(RelAttention(d, h, p, True, d_rel=c) for _ in range(cfg.num_refine))
+        self.refine_hist = nn.ModuleList(RelAttention(d, h, p, d_rel=c) for _ in range(cfg.num_refine))
         self.refine_mode = nn.ModuleList(RelAttention(d, h, p, True) for _ in range(cfg.num_refine))
         self.to_q_traj = nn.Linear(d, d)
         self.to_f_risk = nn.Linear(d, d)
         self.future_embed_traj = nn.Parameter(torch.randn(cfg.future_steps, d) * 0.1)
         self.future_embed_risk = nn.Parameter(torch.randn(cfg.future_steps, d) * 0.1)
-        self.risk_head = mlp(d, d, 1)
-        self.cross_attn = RiskCrossAttention(d, h, p) if cfg.use_risk_cross_attention else None
+        self.risk_head = RiskHead(d)
+        self.cross_attn = (RiskCrossAttention(d, h, p, cfg.risk_key_stride)
+                           if cfg.use_risk_cross_attention else None)
         self.traj_head = mlp(2 * d if cfg.use_risk_cross_attention else d, d, 2)
         self.mode_head = mlp(d, d, 1)
+        self.conflict_head = mlp(2 * d, d, 1) if cfg.use_conflict_head else None
 
     # --- encoders ---------------------------------------------------------------------------
 
@@ -284,6 +346,24 @@ class RiskPredictor(nn.Module):
     def _step_times(self, ref: Tensor) -> Tensor:
         H = self.cfg.history_steps
         return (torch.arange(H, dtype=ref.dtype, device=ref.device) - (H - 1)) * self.cfg.hist_dt
+
+    def _embed(self, agent_hist: Tensor, agent_attr: Tensor, map_points: Tensor, map_attr: Tensor):
+        """1. per-step agent tokens [B, N, H, d] and per-polyline map tokens [B, M, d]."""
+        B, N, H = agent_hist.shape[:3]
+        attr = agent_attr.unsqueeze(2).expand(B, N, H, agent_attr.shape[-1])
+        x_hist = self.agent_embed(torch.cat([agent_hist, attr], dim=-1))
+        step = map_points[:, :, 1:] - map_points[:, :, :-1]
+        step = torch.cat([step, step[:, :, -1:]], dim=2)
+        pts = self.point_embed(torch.cat([map_points, step], dim=-1))  # [B, M, P, d]
+        x_map = self.map_fuse(torch.cat([pts.max(dim=2).values, self.map_attr_embed(map_attr)], dim=-1))
+        return x_hist, x_map
+
+    def _scene_velocity(self, agent_hist: Tensor, apose: Tensor) -> Tensor:
+        """Last observed velocity [B, N, 2] rotated from the agent's own frame into the scene frame."""
+        H = agent_hist.shape[2]
+        v = agent_hist[:, :, H - 1, 2:4]
+        c, s = apose[..., 2], apose[..., 3]
+        return torch.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], dim=-1)
 
     def forward(
         self,
@@ -301,14 +381,7 @@ class RiskPredictor(nn.Module):
         B, N, H = agent_hist.shape[0], agent_hist.shape[1], agent_hist.shape[2]
         K = cfg.num_modes
         hist_mask = agent_hist_mask & agent_mask.unsqueeze(-1)
-
-        # 1. embeddings
-        attr = agent_attr.unsqueeze(2).expand(B, N, H, agent_attr.shape[-1])
-        x_hist = self.agent_embed(torch.cat([agent_hist, attr], dim=-1))  # [B, N, H, d]
-        step = map_points[:, :, 1:] - map_points[:, :, :-1]
-        step = torch.cat([step, step[:, :, -1:]], dim=2)
-        pts = self.point_embed(torch.cat([map_points, step], dim=-1))  # [B, M, P, d]
-        x_map = self.map_fuse(torch.cat([pts.max(dim=2).values, self.map_attr_embed(map_attr)], dim=-1))
+        x_hist, x_map = self._embed(agent_hist, agent_attr, map_points, map_attr)
 
         # 2. temporal attention over each agent's history (all steps share the agent's frame)
         hpose = self._history_poses(agent_hist)  # [B, N, H, 4]
@@ -319,13 +392,15 @@ class RiskPredictor(nn.Module):
         x_hist = self.temporal_attn(x_hist, x_hist, rel_t, t_mask)
         x_agent = x_hist[:, :, H - 1]  # [B, N, d]
 
-        # 3. agent-map, agent-agent (scene frame poses)
+        # 3. agent-map, agent-agent (scene frame poses; agent pairs also see relative velocity)
         apose = pose_from_xyh(agent_pose)
         mpose = pose_from_xyh(map_pose)
         rel_am = self.rel_map(relative_features(apose, mpose, None, cfg.distance_scale))
         am_mask = agent_mask.unsqueeze(-1) & map_mask.unsqueeze(-2)
         x_agent = self.map_attn(x_agent, x_map, rel_am, am_mask)
-        rel_aa = self.rel_agent(relative_features(apose, apose, None, cfg.distance_scale))  # [B,N,N,d]
+        vel = self._scene_velocity(agent_hist, apose)
+        rel_aa = self.rel_agent(relative_features(apose, apose, None, cfg.distance_scale, vel, vel,
+                                                  cfg.speed_scale))  # [B, N, N, c]
         aa_mask = agent_mask.unsqueeze(-1) & agent_mask.unsqueeze(-2)
         x_agent = self.agent_attn(x_agent, x_agent, rel_aa, aa_mask)
 
@@ -336,27 +411,31 @@ class RiskPredictor(nn.Module):
         origin = torch.zeros_like(hpose[:, :, :1])
         origin = torch.cat([origin[..., :2], torch.ones_like(origin[..., :1]), origin[..., 3:]], dim=-1)
         dt_h = t.reshape(1, 1, 1, H).expand(B, N, 1, H)  # history step time - now
-        rel_h = self.rel_hist(relative_features(origin, hpose, dt_h, cfg.distance_scale))  # [B,N,1,H,d]
-        h_mask = hist_mask.unsqueeze(-2).unsqueeze(1).expand(B, 1, N, K, H)
-        rel_aa_k = rel_aa.unsqueeze(1)  # [B, 1, N, N, d], broadcast over modes
+        rel_h = self.rel_hist(relative_features(origin, hpose, dt_h, cfg.distance_scale))  # [B,N,1,H,c]
+        h_mask = hist_mask.unsqueeze(-2).expand(B, N, K, H)
+        rel_aa_k = rel_aa.unsqueeze(1)  # [B, 1, N, N, c], broadcast over modes
         aa_mask_k = aa_mask.unsqueeze(1).expand(B, K, N, N)
         for agent_l, hist_l, mode_l in zip(
             self.refine_agent, self.refine_hist, self.refine_mode, strict=True
         ):
             x = agent_l(x, x, rel_aa_k, aa_mask_k)  # [B,K,N,d]
             xn = x.transpose(1, 2)  # [B, N, K, d]
-            xn = hist_l(xn, x_hist, rel_h, h_mask[:, 0])  # senders: the agent's own history
+            xn = hist_l(xn, x_hist, rel_h, h_mask)  # senders: the agent's own history
             xn = mode_l(xn, xn, None, None)  # all K modes of one agent see each other
             x = xn.transpose(1, 2)
         tok = x.transpose(1, 2)  # [B, N, K, d]
+        return self._decode(tok, x_agent, agent_hist, agent_mask)
 
-        # 6. decoder
+    def _decode(self, tok: Tensor, x_agent: Tensor, agent_hist: Tensor,
+                agent_mask: Tensor) -> dict[str, Tensor]:
+        """6. risk and trajectory heads, 7. joint mode head, 8. conflict head."""
+        cfg = self.cfg
+        B, N, H = agent_hist.shape[:3]
         q_tok, r_tok = self.to_q_traj(tok), self.to_f_risk(tok)  # [B, N, K, d]
+        risk, f_risk = self.risk_head(r_tok, self.future_embed_risk)  # [B, N, K, F], [B, N, K, F, d]
         q_traj = q_tok.unsqueeze(3) + self.future_embed_traj  # [B, N, K, F, d]
-        f_risk = r_tok.unsqueeze(3) + self.future_embed_risk
-        risk = self.risk_head(f_risk).squeeze(-1)  # [B, N, K, F]
         if self.cross_attn is not None:
-            f_c = self.cross_attn(q_tok, self.future_embed_traj, r_tok, self.future_embed_risk)
+            f_c = self.cross_attn(q_tok, self.future_embed_traj, f_risk)
             traj = self.traj_head(torch.cat([q_traj, f_c], dim=-1))
         else:
             traj = self.traj_head(q_traj)
@@ -365,16 +444,11 @@ class RiskPredictor(nn.Module):
             tf = torch.arange(1, cfg.future_steps + 1, dtype=v.dtype, device=v.device) * cfg.hist_dt
             traj = traj + (v.reshape(B, N, 1, 1, 2) * tf.reshape(1, 1, 1, -1, 1))
 
-        # 7. joint mode head: mean over real agents
         am = agent_mask.to(tok.dtype).unsqueeze(-1)  # [B, N, 1]
         per_agent = self.mode_head(tok).squeeze(-1)  # [B, N, K]
         mode_logits = (per_agent * am).sum(1) / am.sum(1).clamp(min=1.0)
-        return {"traj": traj, "risk": risk, "mode_logits": mode_logits}
-
-
-def build_model(cfg: ModelConfig) -> RiskPredictor:
-    return RiskPredictor(cfg)
-
-
-def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
+        out = {"traj": traj, "risk": risk, "mode_logits": mode_logits}
+        if self.conflict_head is not None:  # beside the risk head: the agent token and its risk tokens
+            feats = torch.cat([x_agent, r_tok.amax(dim=2)], dim=-1)
+            out["conflict_logit"] = self.conflict_head(feats).squeeze(-1)
+        return out

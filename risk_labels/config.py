@@ -175,6 +175,7 @@ class CostConfig:
     w_r: float = 0.5  # weight of ln(1 + 0.25 M |v_j - v_i|^2) (relative kinetic energy, J)
     sigma_c: float = 1.0  # m, Gaussian diffusion of the obstacle cost beyond its box
     support_sigmas: float = 4.0  # cost is 0 beyond this many sigma_c from the box (exp(-8) = 3e-4)
+    aggregation: str = "sum"  # R_i over obstacles: "sum" of C_ij I_ij (the design) or their "max"
     masses_kg: dict[str, float] = dataclasses.field(
         default_factory=lambda: {
             "car": 1500.0, "truck": 10000.0, "bus": 10000.0, "motorcycle": 250.0,
@@ -185,6 +186,8 @@ class CostConfig:
     def __post_init__(self) -> None:
         if not self.sigma_c > 0 or not self.support_sigmas > 0:
             raise ConfigError("cost.sigma_c and cost.support_sigmas must be > 0")
+        if self.aggregation not in ("sum", "max"):
+            raise ConfigError(f"cost.aggregation must be sum or max, got {self.aggregation!r}")
         for name, m in self.masses_kg.items():
             if not m > 0:
                 raise ConfigError(f"cost.masses_kg.{name} must be > 0, got {m!r}")

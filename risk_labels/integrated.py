@@ -128,7 +128,8 @@ def integrated_risk_reference(states: AgentStates, cfg: RiskLabelConfig) -> np.n
             if i == j or states.group[i] != states.group[j]:
                 continue
             c_ij = obstacle_cost(states.vx[i], states.vy[i], states.vx[j], states.vy[j], mass[j], cfg.cost)
-            out[i] += c_ij * _reference_pair(states, i, j, kappa[i], cfg)
+            value = c_ij * _reference_pair(states, i, j, kappa[i], cfg)
+            out[i] = max(out[i], value) if cfg.cost.aggregation == "max" else out[i] + value
     return out
 
 
@@ -223,28 +224,26 @@ def _pair_integrals(p: dict[str, np.ndarray], nx: int, ny: int, gauss: bool, cfg
     return np.einsum("pab,pab->p", g, w) * (h * h * (0.5 if gauss else 1.0))
 
 
-def integrated_risk(states: AgentStates, cfg: RiskLabelConfig) -> np.ndarray:
-    """R_i per agent (N,), summed over the other agents of its group; 0 for a lone agent.
+def pair_integrals(states: AgentStates, cfg: RiskLabelConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i, j, I_ij) for every ordered pair of one group whose field and cost support overlap.
 
-    Vectorised over egos, obstacles and lattice points; pairs are culled by reach and batched by
-    lattice size in chunks of at most `cfg.grid.chunk_points` evaluations. Equals
-    `integrated_risk_reference` to rounding.
+    I_ij = integral of DRF_i * w_j dA (the field of ego i times the unit cost footprint of
+    obstacle j); pairs not listed have I_ij = 0. The cost C_ij multiplies it afterwards, which is
+    what lets a calibration search vary the cost weights and the obstacle aggregation without
+    integrating again.
     """
     n = states.n
-    out = np.zeros(n)
     kappa = _curvature(states, cfg.drf.kappa_max)
     _check_finite(states, kappa)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
     if n < 2:
-        return out
+        return empty
     x = np.asarray(states.x, dtype=np.float64)
     y = np.asarray(states.y, dtype=np.float64)
     psi = np.asarray(states.psi, dtype=np.float64)
     length = np.asarray(states.length, dtype=np.float64)
     width = np.asarray(states.width, dtype=np.float64)
-    vx = np.asarray(states.vx, dtype=np.float64)
-    vy = np.asarray(states.vy, dtype=np.float64)
-    speed = np.hypot(vx, vy)
-    mass = masses_of(states.agent_type, cfg.cost)
+    speed = np.hypot(np.asarray(states.vx, dtype=np.float64), np.asarray(states.vy, dtype=np.float64))
     bx, by = bumper_position(x, y, psi, length)
     cos_psi, sin_psi = np.cos(psi), np.sin(psi)
     radius, lateral = field_reach(speed, kappa, cfg.drf)
@@ -252,7 +251,7 @@ def integrated_risk(states: AgentStates, cfg: RiskLabelConfig) -> np.ndarray:
     s_max = lookahead(speed, cfg.drf)
     slope_in, slope_out = width_slopes(kappa, cfg.drf)
     group = np.asarray(states.group)
-
+    out_i, out_j, out_v = [], [], []
     for i, j in _candidate_pairs(group, PAIR_BLOCK):
         dx, dy = x[j] - bx[i], y[j] - by[i]
         x0 = cos_psi[i] * dx + sin_psi[i] * dy
@@ -287,6 +286,39 @@ def integrated_risk(states: AgentStates, cfg: RiskLabelConfig) -> np.ndarray:
                 sel = members[c0 : c0 + per_chunk]
                 chunk = {name: a[sel] for name, a in pairs.items()}
                 integral[sel] = _pair_integrals(chunk, na, nb, use_gauss, cfg)
-        c_ij = obstacle_cost(vx[i], vy[i], vx[j], vy[j], mass[j], cfg.cost)
-        out += np.bincount(i, weights=c_ij * integral, minlength=n)
+        out_i.append(i)
+        out_j.append(j)
+        out_v.append(integral)
+    if not out_i:
+        return empty
+    return np.concatenate(out_i), np.concatenate(out_j), np.concatenate(out_v)
+
+
+def aggregate_obstacles(i: np.ndarray, contribution: np.ndarray, n: int, how: str) -> np.ndarray:
+    """Per-ego risk from per-pair contributions C_ij I_ij: their sum (the design's) or their max."""
+    out = np.zeros(n)
+    if how == "sum":
+        out += np.bincount(i, weights=contribution, minlength=n)
+    elif how == "max":
+        np.maximum.at(out, i, contribution)
+    else:
+        raise ValueError(f"cost.aggregation {how!r}: expected sum or max")
     return out
+
+
+def integrated_risk(states: AgentStates, cfg: RiskLabelConfig) -> np.ndarray:
+    """R_i per agent (N,), aggregated over the other agents of its group (`cost.aggregation`:
+    sum, as in the design, or max); 0 for a lone agent.
+
+    Vectorised over egos, obstacles and lattice points; pairs are culled by reach and batched by
+    lattice size in chunks of at most `cfg.grid.chunk_points` evaluations. Equals
+    `integrated_risk_reference` to rounding.
+    """
+    i, j, integral = pair_integrals(states, cfg)
+    if i.size == 0:
+        return np.zeros(states.n)
+    mass = masses_of(states.agent_type, cfg.cost)
+    vx = np.asarray(states.vx, dtype=np.float64)
+    vy = np.asarray(states.vy, dtype=np.float64)
+    c_ij = obstacle_cost(vx[i], vy[i], vx[j], vy[j], mass[j], cfg.cost)
+    return aggregate_obstacles(i, c_ij * integral, states.n, cfg.cost.aggregation)

@@ -23,12 +23,14 @@ from model.features import (
     FEATURE_NAMES,
     OUTPUT_NAMES,
     POLYLINE_TYPES,
+    REQUIRED_OUTPUT_NAMES,
     FeatureBatch,
     FeatureConfig,
     Segment,
     build_features,
     decode_outputs,
 )
+from model.fusion import combiner_from_metadata
 from risk_labels.types import AGENT_TYPES
 from service.config import ServiceConfig
 
@@ -169,17 +171,22 @@ class ModelRuntime:
         self.provider = self.session.get_providers()[0]
         inputs = {i.name for i in self.session.get_inputs()}
         outputs = [o.name for o in self.session.get_outputs()]
-        if inputs != set(FEATURE_NAMES) or set(OUTPUT_NAMES) - set(outputs):
+        if inputs != set(FEATURE_NAMES) or set(REQUIRED_OUTPUT_NAMES) - set(outputs):
             raise ModelLoadError(
                 f"{self.path}: inputs {sorted(inputs)} / outputs {outputs} are not the riskscreen network's "
                 f"({list(FEATURE_NAMES)} -> {list(OUTPUT_NAMES)})"
             )
+        self.output_names = [n for n in OUTPUT_NAMES if n in outputs]
         meta = dict(self.session.get_modelmeta().custom_metadata_map)
         self.metadata = {k[len(META_PREFIX) :]: v for k, v in meta.items() if k.startswith(META_PREFIX)}
         if "feature_config" not in self.metadata:
             raise ModelLoadError(f"{self.path}: metadata key {META_PREFIX}feature_config is missing")
         self.feature_config = feature_config_from_json(self.metadata["feature_config"])
         self.version = self.metadata.get("version", "unknown")
+        try:
+            self.combiner = combiner_from_metadata(self.metadata)
+        except ValueError as exc:
+            raise ModelLoadError(f"{self.path}: {exc}") from None
         self.name = self.path.stem
         self.sha256 = sha256_file(self.path)
         cfg = self.feature_config
@@ -206,8 +213,8 @@ class ModelRuntime:
         }
 
     def run(self, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        values = self.session.run(list(OUTPUT_NAMES), {n: features[n] for n in FEATURE_NAMES})
-        return dict(zip(OUTPUT_NAMES, values, strict=True))
+        values = self.session.run(self.output_names, {n: features[n] for n in FEATURE_NAMES})
+        return dict(zip(self.output_names, values, strict=True))
 
     def warm_up(self) -> int:
         """Run every bucket shape once (so none is planned on a live request); returns how many."""
@@ -236,11 +243,10 @@ class ModelRuntime:
         k = len(segments)
         results = decode_outputs(
             frames,
-            out["traj"][:k],
-            out["risk"][:k],
-            out["mode_logits"][:k],
+            {name: value[:k] for name, value in out.items()},
             top_k=top_k,
             cfg=self.feature_config,
+            combiner=self.combiner,
         )
         return [
             r if _all_finite(r) else NonFiniteOutput(f"the model produced non-finite outputs for {r['id']!r}")

@@ -25,6 +25,7 @@ from model.features import (
     to_local,
     validate_segment,
 )
+from model.fusion import UNFITTED
 from risk_labels.config import load_config
 from risk_labels.types import AGENT_TYPES
 
@@ -186,7 +187,8 @@ def test_segment_without_map_and_with_one_agent():
     out = decode_outputs(
         [fr], np.zeros((1, 1, 6, CFG.future, 2)), np.zeros((1, 1, 6, CFG.future)), np.zeros((1, 6))
     )
-    assert out[0]["agents"] == [] and out[0]["score"] == 0.0
+    assert out[0]["agents"] == [] and out[0]["score"] == 0.0 and out[0]["conflict_probability"] == 0.0
+    assert out[0]["driver"] == "" and out[0]["counterpart"] == ""
 
 
 def test_shorter_history_is_left_padded():
@@ -271,7 +273,10 @@ def test_targets_and_decode_round_trip():
             assert np.abs(a["trajectories"][0][v] - fut["future_xy"][i][v]).max() < 1e-3
             assert np.allclose(a["risk"][v], fut["future_risk"][i][v], rtol=1e-5)  # same risk in every mode
         best = max(float(a["risk"].max()) for a in res["agents"])
-        assert res["score"] == pytest.approx(best)
+        assert res["risk_peak"] == pytest.approx(best)
+        # no fitted combiner: the score is the unfitted (monotone in the risk peak) probability
+        assert not res["calibrated"] and res["score"] == res["conflict_probability"]
+        assert res["score"] == pytest.approx(UNFITTED.probability(res["features"]))
     assert out[0]["modes"].tolist() == [1, 2] and np.all(np.diff(out[0]["agents"][0]["probabilities"]) <= 0)
 
 
@@ -283,7 +288,8 @@ def test_decode_weights_risk_by_mode_probability():
     logits = np.log(np.array([[0.25, 0.75]]))
     out = decode_outputs(frames, np.zeros((1, 1, 2, CFG.future, 2)), risk_to_target(risk_units, CFG), logits)
     assert np.allclose(out[0]["agents"][0]["risk"], 0.25 * 1 + 0.75 * 3)
-    assert out[0]["score"] == pytest.approx(2.5)
+    assert out[0]["risk_peak"] == pytest.approx(2.5)
+    assert out[0]["features"]["risk_peak"] == pytest.approx(np.log1p(2.5))
 
 
 def test_config_loads_via_load_config(tmp_path):

@@ -170,3 +170,67 @@ def test_without_risk_cross_attention_is_a_different_graph() -> None:
     out = _run(without, f)
     assert out["traj"].shape == (2, 4, 6, 30, 2) and all(np.isfinite(v).all() for v in out.values())
     assert set(INPUT_NAMES) == set(f)
+
+
+def _explicit_rel_attention(layer, recv, send, rel, mask):
+    """RelAttention written the obvious way: per-pair key and value terms k_rel(u), v_rel(u)."""
+    h, dh = layer.h, layer.dh
+    q = layer.q(layer.norm_q(recv)).unflatten(-1, (h, dh)).transpose(-2, -3)  # [*, h, R, dh]
+    sn = layer.norm_kv(send)
+    k = layer.k(sn).unflatten(-1, (h, dh)).transpose(-2, -3)
+    v = layer.v(sn).unflatten(-1, (h, dh)).transpose(-2, -3)
+    kr = layer.k_rel(rel).unflatten(-1, (h, dh)).movedim(-2, -4)  # [*, h, R|1, S, dh]
+    vr = layer.v_rel(rel).unflatten(-1, (h, dh)).movedim(-2, -4)
+    scores = (q @ k.transpose(-1, -2) + (q.unsqueeze(-2) * kr).sum(-1)) / math.sqrt(dh)
+    m = mask.unsqueeze(-3)
+    w = torch.softmax(torch.where(m, scores, torch.full_like(scores, -1e9)), -1) * m.to(scores.dtype)
+    upd = w @ v + (w.unsqueeze(-1) * vr).sum(-2)
+    x = recv + layer.out(upd.transpose(-2, -3).flatten(-2))
+    return x + layer.ff(layer.ff_norm(x))
+
+
+@pytest.mark.parametrize("broadcast", ["none", "modes", "receivers"])
+def test_folded_relative_attention_equals_explicit_pair_projections(broadcast) -> None:
+    from model.network import RelAttention
+
+    torch.manual_seed(3)
+    d, c = 16, 8
+    layer = RelAttention(d, 2, 0.0, self_attention=False, d_rel=c).eval()
+    B, K, R, S = 2, 3, 4, 5
+    if broadcast == "none":  # rel per (receiver, sender)
+        recv, send = torch.randn(B, R, d), torch.randn(B, S, d)
+        rel = torch.randn(B, R, S, c)
+        mask = torch.rand(B, R, S) > 0.3
+    elif broadcast == "modes":  # rel shared by the K modes: [B, 1, R, S, c] for receivers [B, K, R, d]
+        recv, send = torch.randn(B, K, R, d), torch.randn(B, K, S, d)
+        rel = torch.randn(B, 1, R, S, c)
+        mask = torch.rand(B, K, R, S) > 0.3
+    else:  # rel shared by every receiver: [B, N, 1, S, c] (history refinement)
+        recv, send = torch.randn(B, K, R, d), torch.randn(B, K, S, d)
+        rel = torch.randn(B, K, 1, S, c)
+        mask = torch.rand(B, K, R, S) > 0.3
+    mask[..., 0, :] = False  # a fully masked row stays finite and gets no update
+    with torch.no_grad():
+        fast = layer(recv, send, rel, mask)
+        slow = _explicit_rel_attention(layer, recv, send, rel, mask)
+    torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
+    assert torch.isfinite(fast).all()
+
+
+def test_relative_velocity_features_are_the_receivers_view() -> None:
+    # receiver at the origin heading +y, sender 10 m ahead of it (at (0, 10)) driving at it (-y, 5 m/s)
+    recv = torch.tensor([[0.0, 0.0, 0.0, 1.0]])
+    send = torch.tensor([[0.0, 10.0, 1.0, 0.0]])
+    feats = relative_features(recv, send, None, 50.0, torch.tensor([[0.0, 0.0]]), torch.tensor([[0.0, -5.0]]),
+                              10.0)[0, 0].numpy()
+    assert feats.shape == (9,)
+    np.testing.assert_allclose(feats[:3], [10 / 50, 1.0, 0.0], atol=1e-6)  # straight ahead
+    np.testing.assert_allclose(feats[6:], [-0.5, 0.0, 0.5], atol=1e-6)  # coming at it, closing at 5 m/s
+
+
+def test_conflict_head_switch() -> None:
+    f = synthetic_features(2, 4, 3, n_valid_agents=[4, 2], seed=5)
+    out = _run(_model(8), f)
+    assert out["conflict_logit"].shape == (2, 4) and np.isfinite(out["conflict_logit"]).all()
+    without = _run(_model(8, use_conflict_head=False), f)
+    assert "conflict_logit" not in without and without["traj"].shape == out["traj"].shape

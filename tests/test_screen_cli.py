@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from riskscreen.cli import app
 from training import screening_metrics as sm
 from training.conflicts import WindowTracks, label_window_reference
-from training.screen import BASELINES, aggregate_risk, baseline_scores
+from training.screen import BASELINES, EVIDENCE, METHOD_LABELS, aggregate_risk, baseline_scores
 
 runner = CliRunner()
 
@@ -74,9 +74,13 @@ def test_screen_writes_a_ranked_table(screened):
     _, out, cache, output = screened
     df = pd.read_parquet(out)
     assert len(df) == 17 and "17 windows" in output
-    for col in ("rank", "recording", "scenario", "start_frame", "n_agents", "score", "driver", "label",
-                "min_ttc", "pet", "conflict_pair", "model_no_attn", *BASELINES):
+    for col in ("rank", "recording", "scenario", "start_frame", "n_agents", "score", "conflict_probability",
+                "driver", "counterpart", "peak_t_s", "label", "min_ttc", "pet", "conflict_pair",
+                "model_no_attn", *EVIDENCE, *BASELINES):
         assert col in df.columns
+    # the fused score is the conflict probability; the explanation names real agents of the window
+    np.testing.assert_allclose(df["score"], df["conflict_probability"], rtol=1e-12)
+    assert set(df["driver"]) <= {"1", "2", "3", "4"} and set(df["counterpart"]) <= {"", "1", "2", "3", "4"}
     assert (df["rank"].to_numpy() == np.arange(1, 18)).all()
     assert np.all(np.diff(df["score"].to_numpy()) <= 0)
     assert np.isfinite(df["score"]).all()
@@ -98,7 +102,7 @@ def test_screen_writes_a_ranked_table(screened):
     assert set(df.loc[df["label"], "conflict_pair"]) == {"1|2"}
 
 
-def test_max_aggregation_equals_decode_outputs_score(screened, tiny_model):
+def test_fused_score_equals_decode_outputs_score(screened, tiny_model):
     import pandas as pd
 
     from model.features import decode_outputs
@@ -150,7 +154,8 @@ def test_report_writes_table_and_figures(screened, tiny_model):
     text = (report / "report.md").read_text()
     df = pd.read_parquet(out)
     y = df["label"].to_numpy()
-    for col, name in (("score", "model"), ("podar", "PODAR"), ("inv_ttc", "1/TTC")):
+    for col, name in (("score", METHOD_LABELS["score"]), ("podar", "PODAR"), ("inv_ttc", "1/TTC"),
+                      ("pred_conflict", METHOD_LABELS["pred_conflict"])):
         row = next(line for line in text.splitlines() if line.startswith(f"| {name} |"))
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert float(cells[1]) == pytest.approx(sm.roc_auc(y, df[col]), abs=5e-4)
@@ -221,5 +226,26 @@ def test_a_segment_the_feature_builder_rejects_scores_nan_and_the_rest_survive(s
     good = scorer.score([w.segment for w in windows])
     mixed = scorer.score([windows[0].segment, bad, windows[2].segment])
     assert scorer.rejected == 1
-    assert math.isnan(mixed[1][0]) and mixed[1][1] == ""
-    assert mixed[0] == pytest.approx(good[0]) and mixed[2] == pytest.approx(good[2])
+    assert math.isnan(mixed[1]["score"]) and mixed[1]["driver"] == ""
+    for k in (0, 2):
+        assert mixed[k]["score"] == pytest.approx(good[k]["score"])
+        assert mixed[k]["driver"] == good[k]["driver"]
+
+
+def test_parallel_screening_writes_the_same_table(tmp_path, tiny_model):
+    """Two recording files scored in two worker processes give exactly the single-process table."""
+    import pandas as pd
+
+    data = tmp_path / "data"
+    _write_recording(data / "DR_TEST_Synthetic")
+    _write_recording(data / "DR_TEST_Other")
+    tables = []
+    for workers in ("1", "2"):
+        out = tmp_path / f"ranked_{workers}.parquet"
+        r = runner.invoke(app, ["screen", str(data), "--model", str(tiny_model), "--cache-dir",
+                                str(tmp_path / "cache"), "--out", str(out), "-j", workers])
+        assert r.exit_code == 0, r.output
+        tables.append(pd.read_parquet(out))
+    assert len(tables[0]) == 34
+    pd.testing.assert_frame_equal(tables[0], tables[1])
+    assert not list(tmp_path.glob(".*partial*"))  # the streaming part file is gone

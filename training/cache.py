@@ -19,6 +19,10 @@ W windows, agents padded to the shard's largest window N (>= 1), H history, F fu
 | `poly_type` | (Q,) int8 | index into POLYLINE_TYPES |
 | `poly_len` | (Q,) int64 | points per polyline |
 | `poly_points` | (sum poly_len, 2) float64 | all polyline points, window by window |
+| `conflict_label` | (W,) bool | FLUID conflict in the future (default `ConflictConfig`) |
+| `conflict_min_ttc`, `conflict_pet` | (W,) float64 | s, of the deciding pair (inf = none) |
+| `conflict_pair` | (W,) str | `"id1|id2"` of the deciding pair, "" when none |
+| `conflict_agent` | (W, N) bool | agent in some conflicting pair (the conflict head's target) |
 
 A shard is rebuilt when its meta no longer matches (format version, source file size/mtime,
 feature or risk config hash, labels source, map file).
@@ -41,10 +45,11 @@ import numpy as np
 from model.features import POLYLINE_TYPES, FeatureConfig, Polyline, Segment
 from model.maps import find_map, load_map
 from risk_labels.config import RiskLabelConfig, config_to_dict
+from risk_labels.conflict_rule import ConflictResult
 from risk_labels.types import AGENT_TYPES, Recording
 from training.windows import LABEL_METRICS, Window, windows_from_recording
 
-SHARD_VERSION: int = 1
+SHARD_VERSION: int = 2  # 2: conflict labels stored with the windows
 DEFAULT_CACHE_DIR = Path(".cache/windows")
 _HIST = ("x", "y", "vx", "vy", "heading")
 _FUT = ("x", "y", "vx", "vy", "psi")
@@ -101,6 +106,11 @@ def windows_to_arrays(windows: Sequence[Window], cfg: FeatureConfig) -> dict[str
         "hist_valid": np.zeros((w, n, h), bool),
         "future_valid": np.zeros((w, n, f), bool),
         "future_risk": np.full((w, n, f), np.nan),
+        "conflict_label": np.zeros(w, bool),
+        "conflict_min_ttc": np.full(w, np.inf),
+        "conflict_pet": np.full(w, np.inf),
+        "conflict_pair": np.array([""] * w, dtype=str),
+        "conflict_agent": np.zeros((w, n), bool),
     }
     for k in _HIST:
         a[f"hist_{k}"] = np.zeros((w, n, h))
@@ -108,7 +118,7 @@ def windows_to_arrays(windows: Sequence[Window], cfg: FeatureConfig) -> dict[str
         a[f"future_{k}"] = np.zeros((w, n, f))
     for m in metrics:
         a[f"label_{m}"] = np.full((w, n), np.nan)
-    poly_count, poly_type, poly_len, points = [], [], [], []
+    poly_count, poly_type, poly_len, points, pairs = [], [], [], [], []
     for i, win in enumerate(windows):
         k, seg = win.num_agents, win.segment
         a["track_ids"][i, :k] = win.track_ids
@@ -124,11 +134,16 @@ def windows_to_arrays(windows: Sequence[Window], cfg: FeatureConfig) -> dict[str
         a["future_valid"][i, :k], a["future_risk"][i, :k] = win.future_valid, win.future_risk
         for m in metrics:
             a[f"label_{m}"][i, :k] = win.hist_labels[m]
+        c = win.conflict_result()
+        a["conflict_label"][i], a["conflict_min_ttc"][i], a["conflict_pet"][i] = c.label, c.min_ttc, c.pet
+        a["conflict_agent"][i, :k] = win.conflict_agents()
+        pairs.append("" if c.pair is None else "|".join(c.pair))
         poly_count.append(len(seg.polylines))
         for pl in seg.polylines:
             poly_type.append(POLYLINE_TYPES.index(pl.type))
             poly_len.append(len(pl.points))
             points.append(np.asarray(pl.points, dtype=np.float64))
+    a["conflict_pair"] = np.array(pairs, dtype=str) if pairs else a["conflict_pair"]
     a["poly_count"] = np.array(poly_count, dtype=np.int64)
     a["poly_type"] = np.array(poly_type, dtype=np.int8)
     a["poly_len"] = np.array(poly_len, dtype=np.int64)
@@ -179,9 +194,24 @@ def arrays_to_windows(a: dict[str, np.ndarray]) -> list[Window]:
                 length=seg.length.copy(),
                 width=seg.width.copy(),
                 hist_labels={m: a[f"label_{m}"][i, :k].copy() for m in metrics},
+                conflict=_stored_conflict(a, i, k),
             )
         )
     return out
+
+
+def _stored_conflict(a: dict[str, np.ndarray], i: int, k: int) -> ConflictResult | None:
+    """The conflict label stored for window i (None for shards written before it was stored)."""
+    if "conflict_label" not in a:
+        return None
+    pair = str(a["conflict_pair"][i])
+    return ConflictResult(
+        label=bool(a["conflict_label"][i]),
+        pair=tuple(pair.split("|")) if pair else None,
+        min_ttc=float(a["conflict_min_ttc"][i]),
+        pet=float(a["conflict_pet"][i]),
+        agents=tuple(np.flatnonzero(a["conflict_agent"][i, :k]).tolist()),
+    )
 
 
 def write_shard(

@@ -19,7 +19,8 @@ from torch.utils.data import DataLoader, Dataset
 from model.features import FeatureConfig, build_features, build_targets
 from training.windows import Window
 
-TARGET_NAMES = ("target_traj", "target_valid", "target_risk", "target_risk_valid")
+TARGET_NAMES = ("target_traj", "target_valid", "target_risk", "target_risk_valid", "target_conflict",
+                "target_conflict_valid")
 
 
 def bucket(n: int, step: int, cap: int | None = None) -> int:

@@ -7,7 +7,9 @@ Definitions (per scene, then averaged over scenes; agents = those with a valid f
 - minJointFDE = min over k of the mean over agents of the error at each agent's last valid step;
 - risk: the network's mode-probability-weighted risk (what the service reports), in label units,
   against the integrated risk of the true future, over entries whose risk label is known; MAE and
-  Spearman's rank correlation over all those entries pooled.
+  Spearman's rank correlation over all those entries pooled;
+- conflict: the conflict head's probability per real agent against "in a conflicting pair of the
+  future" (FLUID rule), AUC and AP pooled over agents (NaN without both classes).
 Baseline "constant velocity": one mode, every agent keeps its last observed velocity (in its own
 frame); its risk is the persistence forecast (the label at the last history frame held for the
 whole future), as a CV world has no other risk model of its own.
@@ -32,7 +34,8 @@ from training.losses import LossConfig, joint_displacement, wta_loss
 from training.windows import Window
 
 PREDICTORS = ("model", "constant_velocity")
-COLUMNS = ("scenario", "predictor", "windows", "minJointADE", "minJointFDE", "risk_mae", "risk_spearman")
+COLUMNS = ("scenario", "predictor", "windows", "minJointADE", "minJointFDE", "risk_mae", "risk_spearman",
+           "conflict_auc", "conflict_ap")
 
 
 def constant_velocity(batch: dict[str, Any], future_steps: int, dt: float) -> torch.Tensor:
@@ -74,16 +77,30 @@ class _Acc:
         self.pred: list[np.ndarray] = []
         self.true: list[np.ndarray] = []
         self.loss: list[float] = []
+        self.conflict_p: list[np.ndarray] = []
+        self.conflict_y: list[np.ndarray] = []
+
+    def _conflict(self) -> tuple[float, float]:
+        from training.screening_metrics import average_precision, roc_auc
+
+        y = np.concatenate(self.conflict_y) if self.conflict_y else np.zeros(0, bool)
+        p = np.concatenate(self.conflict_p) if self.conflict_p else np.zeros(0)
+        if y.all() or not y.any():
+            return math.nan, math.nan
+        return roc_auc(y, p), average_precision(y, p)
 
     def summary(self) -> dict[str, float]:
         p = np.concatenate(self.pred) if self.pred else np.zeros(0)
         t = np.concatenate(self.true) if self.true else np.zeros(0)
+        auc, ap = self._conflict()
         return {
             "windows": self.windows,
             "minJointADE": float(np.mean(self.ade)) if self.ade else math.nan,
             "minJointFDE": float(np.mean(self.fde)) if self.fde else math.nan,
             "risk_mae": float(np.mean(np.abs(p - t))) if len(p) else math.nan,
             "risk_spearman": spearman(p, t),
+            "conflict_auc": auc,
+            "conflict_ap": ap,
             **({"loss": float(np.mean(self.loss))} if self.loss else {}),
         }
 
@@ -145,6 +162,10 @@ def evaluate(
         cv = constant_velocity(batch, feature_cfg.future, feature_cfg.dt)
         hist = batch["hist_risk"].numpy()
         cv_risk = np.repeat(hist[..., None], feature_cfg.future, -1)
+        known = batch["target_conflict_valid"].numpy()
+        conflict_y = batch["target_conflict"].numpy() > 0.5
+        conflict_p = (1.0 / (1.0 + np.exp(-out["conflict_logit"].double().numpy()))
+                      if "conflict_logit" in out else None)
         per = {
             "model": (joint_displacement(out["traj"], tt, tv), pred_risk, rv),
             "constant_velocity": (joint_displacement(cv, tt, tv), cv_risk, rv & np.isfinite(cv_risk)),
@@ -161,6 +182,9 @@ def evaluate(
                     a.true.append(true_risk[i][mask[i]])
                     if name == "model" and losses is not None:
                         a.loss.append(float(losses["total"]))
+                    if name == "model" and conflict_p is not None:
+                        a.conflict_p.append(conflict_p[i][known[i]])
+                        a.conflict_y.append(conflict_y[i][known[i]])
     return {
         p: {g: a.summary() for g, a in sorted(groups.items(), key=lambda kv: kv[0] != "overall")}
         for p, groups in acc.items()

@@ -4,7 +4,8 @@ Joint modes: mode k of a scene is one future for *all* its agents, so the winner
 scene: k* = argmin_k sum over agents valid in the future of the endpoint error, where an agent's
 endpoint is its last valid future step (agents leave the scene). Only mode k* is regressed
 (Huber on positions and on risk targets over valid future steps); the mode head learns k* by
-cross-entropy.
+cross-entropy. The conflict head is trained per real agent by binary cross-entropy with the rare
+positives up-weighted (`conflict_pos_weight`); it does not depend on the winning mode.
 """
 
 from __future__ import annotations
@@ -23,8 +24,10 @@ class LossConfig:
     lambda_traj: float = 1.0
     lambda_risk: float = 1.0
     lambda_mode: float = 1.0
+    lambda_conflict: float = 1.0
     huber_delta_traj: float = 1.0  # m
     huber_delta_risk: float = 1.0  # risk target units (log1p space)
+    conflict_pos_weight: float = 10.0  # BCE weight of a conflicting agent (about 1 in 40 agents is one)
 
 
 def last_valid_index(valid: Tensor) -> Tensor:
@@ -54,7 +57,7 @@ def winner_modes(traj: Tensor, target_traj: Tensor, target_valid: Tensor) -> Ten
 
 
 def wta_loss(outputs: dict[str, Tensor], targets: dict[str, Tensor], cfg: LossConfig) -> dict[str, Tensor]:
-    """Total loss and its parts (`traj`, `risk`, `mode`, `total`), scalars; also `winner` [B]."""
+    """Total loss and its parts (`traj`, `risk`, `mode`, `conflict`, `total`), scalars; also `winner` [B]."""
     traj, risk, logits = outputs["traj"], outputs["risk"], outputs["mode_logits"]
     tt, tv, tr = targets["target_traj"], targets["target_valid"], targets["target_risk"]
     with torch.no_grad():
@@ -73,8 +76,24 @@ def wta_loss(outputs: dict[str, Tensor], targets: dict[str, Tensor], cfg: LossCo
     scene_has = tv.flatten(1).any(-1).to(traj.dtype)  # scenes with no valid future teach nothing
     ce = F.cross_entropy(logits, k_star, reduction="none")
     l_mode = (ce * scene_has).sum() / scene_has.sum().clamp(min=1.0)
-    total = cfg.lambda_traj * l_traj + cfg.lambda_risk * l_risk + cfg.lambda_mode * l_mode
-    return {"total": total, "traj": l_traj, "risk": l_risk, "mode": l_mode, "winner": k_star}
+    l_conflict = conflict_loss(outputs, targets, cfg)
+    total = (cfg.lambda_traj * l_traj + cfg.lambda_risk * l_risk + cfg.lambda_mode * l_mode
+             + cfg.lambda_conflict * l_conflict)
+    return {"total": total, "traj": l_traj, "risk": l_risk, "mode": l_mode, "conflict": l_conflict,
+            "winner": k_star}
+
+
+def conflict_loss(outputs: dict[str, Tensor], targets: dict[str, Tensor], cfg: LossConfig) -> Tensor:
+    """Mean weighted BCE of `conflict_logit` over agents with a known target (0 when none)."""
+    logits = outputs.get("conflict_logit")
+    target = targets.get("target_conflict")
+    if logits is None or target is None:
+        return outputs["traj"].new_zeros(())
+    known = targets["target_conflict_valid"].to(logits.dtype)
+    pos_weight = logits.new_tensor(cfg.conflict_pos_weight)
+    bce = F.binary_cross_entropy_with_logits(logits, target.to(logits.dtype), reduction="none",
+                                             pos_weight=pos_weight)
+    return (bce * known).sum() / known.sum().clamp(min=1.0)
 
 
 def joint_displacement(

@@ -78,7 +78,9 @@ def write_markdown(df, meta, methods, summaries, figures: list[str], notes: list
         f"- ranked table: `{ranked}`",
         f"- model: `{(meta.get('model') or {}).get('path', '?')}` "
         f"(sha256 `{(meta.get('model') or {}).get('sha256', '?')[:16]}`)",
-        f"- scenario aggregation: `{meta.get('aggregation', '?')}`",
+        f"- scenario aggregation: `{meta.get('aggregation', '?')}`"
+        + ("" if (meta.get("model") or {}).get("combiner_calibrated", True)
+           else " (the model has no fitted combiner: its fused score is uncalibrated)"),
         f"- windows: {n}, positive (FLUID conflict in the future 3 s): {pos} ({pos / n:.2%})",
         "",
         "## All windows",
@@ -103,6 +105,10 @@ def write_markdown(df, meta, methods, summaries, figures: list[str], notes: list
     lines += ["", "Best: " + ", ".join(f"{k} {_label(meta, v)}" for k, v in best.items()) + "."]
     lines += ["", "## Per scenario (AUC / AP)", ""] + scenario_table(df, methods, meta)
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
+    overlap = meta.get("screened_training_recordings") or []
+    if overlap:
+        notes = [*notes, f"{len(overlap)} screened recording files were among the model's training "
+                 f"recordings (e.g. {overlap[0]}): not a fair evaluation"]
     if notes:
         lines += ["", "## Notes", ""] + [f"- {x}" for x in notes]
     lines += ["", "Definitions (labels, PET, aggregation, metrics, ties): docs/SCREENING.md.", ""]
@@ -173,18 +179,20 @@ def plot_workload_recall(df, methods, meta, path: Path) -> Path:
 
 
 def plot_risk_by_scenario(df, path: Path) -> Path:
-    """Predicted scenario score per scenario, conflict and other windows side by side (log scale)."""
+    """Scenario score per scenario, conflict and other windows side by side (log scale), with the
+    window counts of each group under its violin."""
     plt = _plt()
     scenarios = sorted(df["scenario"].unique())
     score = df["score"].to_numpy(dtype=np.float64)
     positive_floor = np.min(score[score > 0]) if np.any(score > 0) else 1e-6
     floor = positive_floor / 10
     fig, ax = plt.subplots(figsize=(max(6.0, 1.9 * len(scenarios) + 2), 5.2))
-    data, pos, colors = [], [], []
+    data, pos, colors, counts = [], [], [], []
     for k, scen in enumerate(scenarios):
         g = df[df["scenario"] == scen]
         for j, (flag, color) in enumerate(((False, "tab:blue"), (True, "tab:red"))):
             v = np.log10(np.maximum(g.loc[g["label"] == flag, "score"].to_numpy(dtype=np.float64), floor))
+            counts.append((3 * k + j, v.size))
             if v.size:
                 data.append(v)
                 pos.append(3 * k + j)
@@ -194,10 +202,14 @@ def plot_risk_by_scenario(df, path: Path) -> Path:
         for body, c in zip(parts["bodies"], colors, strict=True):
             body.set_facecolor(c)
             body.set_alpha(0.45)
+    ymin = min((float(np.min(d)) for d in data), default=0.0)
+    for x, n in counts:
+        ax.annotate(f"n={n}", (x, ymin), xytext=(0, -12), textcoords="offset points", ha="center",
+                    fontsize=7, color="0.3")
     ax.set_xticks([3 * k + 0.5 for k in range(len(scenarios))])
     ax.set_xticklabels([s.replace("DR_USA_", "") for s in scenarios], rotation=20, fontsize=8)
-    ax.set_ylabel("log10 predicted scenario risk")
-    ax.set_title("Predicted scenario risk per scenario\n(blue: no conflict, red: conflict windows)",
+    ax.set_ylabel("log10 scenario score")
+    ax.set_title("Scenario score per scenario\n(blue: no conflict, red: conflict windows; n = windows)",
                  fontsize=10)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
@@ -233,13 +245,14 @@ def _find_window(cache_dir: Path, recording: str, start_frame: int):
 
 
 def plot_examples(df, rows: list[int], model: Path, cache_dir: Path, meta, path: Path) -> Path | None:
-    """Each example: map, histories, true futures, top predicted joint modes; risk over the future."""
-    from model.features import decode_outputs
+    """Each example: map, histories, true futures, top predicted joint modes, a colour per agent, the
+    explanation (driver, counterpart, their predicted positions at the peak time); right: the
+    predicted risk of the riskiest agents with the peak time marked."""
     from training.screen import AGGREGATIONS, OnnxScreener, ScreenConfig
 
     plt = _plt()
-    agg = meta.get("aggregation", "max")
-    scorer = OnnxScreener(model, ScreenConfig(aggregation=agg if agg in AGGREGATIONS else "max"))
+    agg = meta.get("aggregation", "fused")
+    scorer = OnnxScreener(model, ScreenConfig(aggregation=agg if agg in AGGREGATIONS else "fused"))
     wins = []
     for r in rows:
         rec, start = str(df["recording"].iloc[r]), int(df["start_frame"].iloc[r])
@@ -249,40 +262,57 @@ def plot_examples(df, rows: list[int], model: Path, cache_dir: Path, meta, path:
         wins.append((r, w))
     fig, axes = plt.subplots(len(wins), 2, figsize=(13, 5.5 * len(wins)), squeeze=False,
                              gridspec_kw={"width_ratios": [1.4, 1]})
+    palette = plt.get_cmap("tab20")
     for (r, w), (ax_map, ax_risk) in zip(wins, axes, strict=True):
-        frames, out = scorer.outputs([w.segment])
-        res = decode_outputs(frames, out, top_k=3, cfg=scorer.feature_cfg)[0]
+        res = scorer.results([w.segment], top_k=3)[0]
         seg = w.segment
-        driver = str(df["driver"].iloc[r])
+        driver, counterpart = str(res["driver"]), str(res["counterpart"])
+        peak = float(res["peak_t_s"])
         pair = str(df["conflict_pair"].iloc[r]).split("|") if df["conflict_pair"].iloc[r] else []
         for pl in seg.polylines:
-            ax_map.plot(pl.points[:, 0], pl.points[:, 1], color="0.8", lw=0.7, zorder=0)
+            ax_map.plot(pl.points[:, 0], pl.points[:, 1], color="0.85", lw=0.7, zorder=0)
         peaks = {a["id"]: float(np.max(a["risk"])) if a["valid"] else 0.0 for a in res["agents"]}
         top = sorted(peaks, key=peaks.get, reverse=True)[:5]
+        top += [a for a in (driver, counterpart) if a and a not in top]
         for n, agent in enumerate(res["agents"]):
             hv = seg.valid[n]
-            is_driver = agent["id"] == driver
-            color = "tab:red" if is_driver else ("tab:orange" if agent["id"] in pair else "tab:blue")
-            ax_map.plot(seg.x[n, hv], seg.y[n, hv], color=color, lw=2)
+            color = palette(n % 20)
+            role = {driver: "driver", counterpart: "counterpart"}.get(agent["id"], "") if agent["id"] else ""
+            lw = 3.0 if role else 1.6
+            ax_map.plot(seg.x[n, hv], seg.y[n, hv], color=color, lw=lw)
             fv = w.future_valid[n]
-            ax_map.plot(w.future_xy[n, fv, 0], w.future_xy[n, fv, 1], color="k", ls="--", lw=0.9)
+            ax_map.plot(w.future_xy[n, fv, 0], w.future_xy[n, fv, 1], color="k", ls="--", lw=0.8)
             for k, traj in enumerate(agent["trajectories"]):
-                ax_map.plot(traj[:, 0], traj[:, 1], color=color, alpha=0.7 - 0.2 * k, lw=1.0)
+                ax_map.plot(traj[:, 0], traj[:, 1], color=color, alpha=0.75 - 0.2 * k, lw=1.0)
             if hv.any():
                 last = np.flatnonzero(hv)[-1]
                 _draw_box(ax_map, seg.x[n, last], seg.y[n, last], seg.heading[n, last], seg.length[n],
                           seg.width[n], color)
-            if agent["id"] in top:
+                tag = agent["id"] + (f" ({role})" if role else "") + (" *" if agent["id"] in pair else "")
+                ax_map.annotate(tag, (seg.x[n, last], seg.y[n, last]), fontsize=7 if role else 6,
+                                color=color, xytext=(3, 3), textcoords="offset points")
+            if role and np.isfinite(peak) and len(agent["trajectories"]):
+                step = min(max(int(round(peak / seg.dt)) - 1, 0), agent["trajectories"].shape[1] - 1)
+                px, py = agent["trajectories"][0, step]
+                ax_map.plot(px, py, marker="*", ms=13, color=color, mec="k", zorder=5)
+            if agent["id"] in top and agent["valid"]:
                 ax_risk.plot(np.arange(1, agent["risk"].size + 1) * seg.dt, agent["risk"], color=color,
-                             lw=2.2 if is_driver else 1.0, label=f"agent {agent['id']}")
+                             lw=2.4 if role else 1.0,
+                             label=f"agent {agent['id']} {role} "
+                                   f"(P conflict {agent['conflict_probability']:.2f})")
+        if np.isfinite(peak):
+            ax_risk.axvline(peak, color="k", ls=":", lw=1, label=f"peak t = {peak:.1f} s")
         ax_map.set_aspect("equal", adjustable="datalim")
+        ax_map.set(xlabel="x (m)", ylabel="y (m)")
         ax_map.set_title(f"{w.recording} @ frame {w.start_frame}: score {df['score'].iloc[r]:.3g}, "
-                         f"label {'conflict' if df['label'].iloc[r] else 'none'}\n"
-                         f"min TTC {df['min_ttc'].iloc[r]:.2f} s, PET {df['pet'].iloc[r]:.2f} s "
-                         f"(red: driver {driver}; orange: conflict pair; dashed: true future; "
-                         f"thin: top-3 predicted modes)", fontsize=8)
-        ax_risk.set(xlabel="future time (s)", ylabel="predicted risk (mode-weighted)",
-                    title="Predicted risk of the 5 riskiest agents")
+                         f"label {'conflict' if df['label'].iloc[r] else 'none'}"
+                         f" (true pair {'-'.join(pair) if pair else 'none'}: min TTC "
+                         f"{df['min_ttc'].iloc[r]:.2f} s, PET {df['pet'].iloc[r]:.2f} s)\n"
+                         f"explanation: driver {driver or '-'}, counterpart {counterpart or '-'}, peak "
+                         f"{peak:.1f} s (stars: their top-mode positions then); dashed: true futures; "
+                         f"thin: top-3 predicted modes; * true conflict pair", fontsize=8)
+        ax_risk.set(xlabel="future time (s)", ylabel="predicted risk (mode-weighted, label units)",
+                    title="Predicted risk of the riskiest agents")
         ax_risk.legend(fontsize=7)
         ax_risk.grid(alpha=0.3)
     fig.tight_layout()

@@ -1,46 +1,55 @@
 """Screening: score every window from its history only, label it from its future, rank.
 
-One row per window (`RANKED_COLUMNS`): the learned model's scenario score and the agent that
-drives it, the ground-truth conflict label (`training.conflicts`), and every baseline screener
-evaluated at the last history frame and aggregated per window by the max over its agents:
+One row per window (`RANKED_COLUMNS`): the model's scenario score with its explanation, the
+ground-truth conflict label (`training.conflicts`), the model's separate pieces of evidence (for
+the ablations), and every baseline screener evaluated at the last history frame and aggregated per
+window by the max over its agents:
 
 | column | screener | from |
 |---|---|---|
-| `score` | the model: aggregated mode-probability-weighted future risk | ONNX outputs |
+| `score` | the model's scenario score (`--aggregation`, default `fused`) | ONNX outputs + combiner |
+| `conflict_probability` | the fused, calibrated P(conflict) (`model.fusion`) | ONNX outputs + combiner |
+| `driver`, `counterpart`, `peak_t_s` | who drives the score, with whom, when (s) | `decode_outputs` |
+| `model_risk` | max over agents and steps of the mode-weighted predicted risk | risk head |
+| `conflict_head` | largest per-agent conflict-head probability | conflict head |
+| `pred_conflict` | predicted-future P(conflict): the FLUID rule on the K modes | `model.future_ssm` |
+| `pred_inv_ttc` | predicted-future mode-weighted max 1/TTC | `model.future_ssm` |
 | `physics_risk` | integrated risk (DRF x dynamic cost) | `hist_labels["risk"]` |
 | `inv_ttc` | 1 / TTC (2D box, constant velocity) | `hist_labels["ttc"]` |
 | `inv_thw` | 1 / THW | `hist_labels["thw"]` |
 | `drac` | DRAC | `hist_labels["drac"]` |
 | `inv_pet` | 1 / predicted PET (constant velocity) | `hist_labels["pet"]` |
 | `podar` | PODAR | `hist_labels["podar"]` |
-| `model_no_attn` | the w/o-cross-attention model, same aggregation | second ONNX file |
+| `model_no_attn`, `model_no_conflict` | the ablation models' fused scores | other ONNX files |
 
 Missing measures (no leader, no other agent: TTC = inf, NaN) score 0; TTC = 0 scores +inf.
 
-Scenario aggregation of the model (`ScreenConfig.aggregation`), all from the per-agent, per-step
-risk r[n, f] = sum_k p_k risk[n, k, f] (p = softmax of the joint mode logits, risk in label
-units), over the agents real at the last history frame:
+Scenario aggregation of the model (`ScreenConfig.aggregation`):
+- `fused` (default): the model's combiner (`riskscreen.combiner` metadata), the same number as
+  the service's `scenario_score` and `conflict_probability`;
+- from the per-agent, per-step risk r[n, f] = sum_k p_k risk[n, k, f] over real agents:
+  `max` (= `model_risk`), `mean`, `topk-mean` (mean of the `top_k_agents` largest peaks).
 
-- `max` (default, identical to `model.features.decode_outputs`' `score`): max over n and f;
-- `mean`: mean over n and f;
-- `topk-mean`: mean of the `top_k_agents` largest per-agent peaks max_f r[n, f].
-
-The driver is always the agent with the largest peak max_f r[n, f].
+Streaming: windows are scored shard by shard (in `workers` processes, one onnxruntime session per
+model per process) and each shard's rows are appended to a temporary Parquet file as they come;
+only the final sort by score reads the (columnar, compact) table back. `screen_stream` yields the
+per-shard row batches, so other sinks (a database, Ray) consume the same rows.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from training.conflicts import ConflictConfig, WindowTracks, label_window
+from training.conflicts import ConflictConfig
 
-AGGREGATIONS: tuple[str, ...] = ("max", "mean", "topk-mean")
+AGGREGATIONS: tuple[str, ...] = ("fused", "max", "mean", "topk-mean")
 
 BASELINES: dict[str, tuple[str, bool]] = {
     # column: (hist_labels metric, inverted)
@@ -53,9 +62,29 @@ BASELINES: dict[str, tuple[str, bool]] = {
 }
 """Baseline screeners: the window's max over agents of the (inverted) measure at the last history frame."""
 
+EVIDENCE: dict[str, str] = {
+    # column: key of the decode_outputs result
+    "model_risk": "risk_peak",
+    "conflict_head": "conflict_max",
+    "pred_conflict": "pred_conflict",
+    "pred_inv_ttc": "pred_inv_ttc",
+}
+"""The model's separate pieces of evidence, each a screening score of its own (ablation rows)."""
+
+EXTRA_MODELS: dict[str, str] = {
+    "model_no_attn": "--no-attn-model",
+    "model_no_conflict": "--no-conflict-model",
+}
+"""Ablation models screened beside the main one (their fused scores), and the flag that adds each."""
+
 METHOD_LABELS: dict[str, str] = {
-    "score": "model",
-    "model_no_attn": "model w/o attn",
+    "score": "model (fused score)",
+    "model_risk": "model: predicted risk only",
+    "conflict_head": "model: conflict head only",
+    "pred_conflict": "predicted-future SSMs: P(conflict)",
+    "pred_inv_ttc": "predicted-future SSMs: 1/TTC",
+    "model_no_attn": "model w/o attn (fused)",
+    "model_no_conflict": "model w/o conflict head (fused)",
     "physics_risk": "physics risk",
     "inv_ttc": "1/TTC",
     "inv_thw": "1/THW",
@@ -66,9 +95,14 @@ METHOD_LABELS: dict[str, str] = {
 """Display names of the score columns, in report order."""
 
 RANKED_COLUMNS: tuple[str, ...] = (
-    "rank", "recording", "scenario", "start_frame", "n_agents", "score", "driver",
-    "label", "min_ttc", "pet", "conflict_pair", *BASELINES,
+    "rank", "recording", "scenario", "start_frame", "n_agents", "score", "conflict_probability",
+    "driver", "counterpart", "peak_t_s", "label", "min_ttc", "pet", "conflict_pair", *EVIDENCE, *BASELINES,
 )
+COLUMN_TYPES: dict[str, str] = {
+    "rank": "int64", "start_frame": "int64", "n_agents": "int64", "label": "bool", "recording": "string",
+    "scenario": "string", "driver": "string", "counterpart": "string", "conflict_pair": "string",
+}
+"""Arrow types of the ranked table's non-float columns (every other column is float64)."""
 METADATA_KEY = b"riskscreen.screen"
 
 
@@ -76,19 +110,19 @@ METADATA_KEY = b"riskscreen.screen"
 class ScreenConfig:
     """Everything `riskscreen screen` can tune."""
 
-    aggregation: str = "max"  # one of AGGREGATIONS
+    aggregation: str = "fused"  # one of AGGREGATIONS
     top_k_agents: int = 3  # agents averaged by the topk-mean aggregation
     batch_size: int = 32  # windows per onnxruntime call
-    threads: int = 1  # onnxruntime intra-op threads
+    threads: int = 1  # onnxruntime intra-op threads (per worker process)
+    workers: int = 1  # processes scoring shards in parallel
     conflicts: ConflictConfig = dataclasses.field(default_factory=ConflictConfig)
 
     def __post_init__(self) -> None:
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation {self.aggregation!r}: expected one of {', '.join(AGGREGATIONS)}")
-        if self.top_k_agents < 1:
-            raise ValueError(f"top_k_agents must be >= 1, got {self.top_k_agents}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        for name in ("top_k_agents", "batch_size", "threads", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -98,7 +132,8 @@ class ScreenConfig:
 
 def aggregate_risk(risk: np.ndarray, real: np.ndarray, agent_ids: Sequence[str], method: str,
                    top_k: int = 3) -> tuple[float, str]:
-    """(scenario score, driver id) from per-agent weighted risk (N, F) and the real-agent mask (N,)."""
+    """(scenario score, driver id) from per-agent weighted risk (N, F) and the real-agent mask (N,);
+    for the risk aggregations (`max`, `mean`, `topk-mean`; `fused` needs the combiner)."""
     risk = np.asarray(risk, dtype=np.float64)
     real = np.asarray(real, dtype=bool)
     if not real.any() or risk.size == 0:
@@ -113,7 +148,7 @@ def aggregate_risk(risk: np.ndarray, real: np.ndarray, agent_ids: Sequence[str],
     elif method == "topk-mean":
         score = float(np.sort(peaks)[::-1][:top_k].mean())
     else:
-        raise ValueError(f"aggregation {method!r}: expected one of {', '.join(AGGREGATIONS)}")
+        raise ValueError(f"aggregation {method!r}: expected one of {', '.join(AGGREGATIONS[1:])}")
     return score, driver
 
 
@@ -134,14 +169,21 @@ def baseline_scores(hist_labels: dict[str, np.ndarray]) -> dict[str, float]:
 # the model through onnxruntime
 # --------------------------------------------------------------------------------------------
 
+NAN_RESULT: dict[str, Any] = {"score": float("nan"), "conflict_probability": float("nan"), "driver": "",
+                              "counterpart": "", "peak_t_s": float("nan"),
+                              **{c: float("nan") for c in EVIDENCE}}
+"""The model columns of a window the feature builder rejects (ranked last by the report)."""
+
 
 class OnnxScreener:
-    """One exported model: features (its own FeatureConfig from the metadata) -> onnxruntime -> scores."""
+    """One exported model: features (its own FeatureConfig from the metadata) -> onnxruntime ->
+    `decode_outputs` (with the model's combiner) -> the model columns of the ranked table."""
 
     def __init__(self, path: str | Path, cfg: ScreenConfig) -> None:
         import onnxruntime as ort
 
         from model.features import FeatureConfig
+        from model.fusion import combiner_from_metadata
 
         self.path = Path(path)
         if not self.path.is_file():
@@ -160,7 +202,11 @@ class OnnxScreener:
                              "(not a riskscreen export)")
         fields = {f.name for f in dataclasses.fields(FeatureConfig)}
         self.feature_cfg = FeatureConfig(**{k: v for k, v in json.loads(raw).items() if k in fields})
+        self.combiner = combiner_from_metadata({k[len("riskscreen."):]: v for k, v in meta.items()
+                                                if k.startswith("riskscreen.")})
+        self.training_recordings = set(json.loads(meta.get("riskscreen.training_recordings", "[]")))
         self.input_names = [i.name for i in self.session.get_inputs()]
+        self.output_names = [o.name for o in self.session.get_outputs()]
         self.cfg = cfg
         self.rejected = 0  # segments the feature builder refused (scored NaN)
 
@@ -170,33 +216,39 @@ class OnnxScreener:
 
         feats, frames = build_features(segments, self.feature_cfg)
         arrays = feats.as_dict()
-        names = [o.name for o in self.session.get_outputs()]
-        values = self.session.run(names, {n: arrays[n] for n in self.input_names})
-        return frames, dict(zip(names, values, strict=True))
+        values = self.session.run(self.output_names, {n: arrays[n] for n in self.input_names})
+        return frames, dict(zip(self.output_names, values, strict=True))
 
-    def score(self, segments: Sequence[Any]) -> list[tuple[float, str]]:
-        """(scenario score, driver id) per segment; a segment the feature builder rejects scores
-        (NaN, "") and is counted in `rejected` (the others of its batch are scored one by one)."""
-        try:
-            return self._score_batch(segments)
-        except ValueError:
-            if len(segments) == 1:
-                self.rejected += 1
-                return [(float("nan"), "")]
-            return [s for seg in segments for s in self.score([seg])]
-
-    def _score_batch(self, segments: Sequence[Any]) -> list[tuple[float, str]]:
+    def results(self, segments: Sequence[Any], top_k: int = 1) -> list[dict[str, Any]]:
+        """`decode_outputs` results of one batch (raises ValueError for a rejected segment)."""
         from model.features import decode_outputs
 
         frames, out = self.outputs(segments)
-        results = decode_outputs(frames, out, top_k=1, cfg=self.feature_cfg)
-        scores = []
-        for res in results:
+        return decode_outputs(frames, out, top_k=top_k, cfg=self.feature_cfg, combiner=self.combiner)
+
+    def score(self, segments: Sequence[Any]) -> list[dict[str, Any]]:
+        """The model columns per segment; a segment the feature builder rejects gets NAN_RESULT and
+        is counted in `rejected` (the others of its batch are scored one by one)."""
+        try:
+            return [self.columns(r) for r in self.results(segments)]
+        except ValueError:
+            if len(segments) == 1:
+                self.rejected += 1
+                return [dict(NAN_RESULT)]
+            return [row for seg in segments for row in self.score([seg])]
+
+    def columns(self, res: dict[str, Any]) -> dict[str, Any]:
+        """The ranked table's model columns of one decoded result, with `score` per aggregation."""
+        row = {"score": float(res["score"]), "conflict_probability": float(res["conflict_probability"]),
+               "driver": res["driver"], "counterpart": res["counterpart"], "peak_t_s": float(res["peak_t_s"]),
+               **{c: float(res[k]) for c, k in EVIDENCE.items()}}
+        if self.cfg.aggregation != "fused":
             risk = np.stack([a["risk"] for a in res["agents"]]) if res["agents"] else np.zeros((0, 0))
             real = np.array([a["valid"] for a in res["agents"]], dtype=bool)
             ids = [a["id"] for a in res["agents"]]
-            scores.append(aggregate_risk(risk, real, ids, self.cfg.aggregation, self.cfg.top_k_agents))
-        return scores
+            row["score"], row["driver"] = aggregate_risk(risk, real, ids, self.cfg.aggregation,
+                                                         self.cfg.top_k_agents)
+        return row
 
 
 # --------------------------------------------------------------------------------------------
@@ -266,71 +318,205 @@ def _batches(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
 
 
 # --------------------------------------------------------------------------------------------
-# screening
+# screening: one shard -> its rows; many shards -> a stream of row batches
 # --------------------------------------------------------------------------------------------
 
 
-def screen_windows(windows: Iterable[Any], model: OnnxScreener, no_attn: OnnxScreener | None = None,
-                   cfg: ScreenConfig | None = None, progress: bool = True,
-                   total: int | None = None) -> dict[str, list]:
-    """Columns of the ranked table (unsorted) for `windows`, scored batch by batch."""
+def empty_columns(extra: Iterable[str] = ()) -> dict[str, list]:
+    return {c: [] for c in RANKED_COLUMNS if c != "rank"} | {c: [] for c in extra}
+
+
+def screen_windows(windows: Iterable[Any], model: OnnxScreener, extra: dict[str, OnnxScreener] | None = None,
+                   cfg: ScreenConfig | None = None, progress: Callable[[int], None] | None = None
+                   ) -> dict[str, np.ndarray]:
+    """Columns of the ranked table (unsorted, no `rank`) for `windows`, scored batch by batch.
+
+    `extra` maps EXTRA_MODELS columns to their models (their fused scores); `progress(n)` is
+    called after every batch with its window count.
+    """
+    cfg = cfg or model.cfg
+    extra = extra or {}
+    cols = empty_columns(extra)
+    for batch in _batches(windows, cfg.batch_size):
+        segs = [w.segment for w in batch]
+        scored = model.score(segs)
+        others = {name: m.score(segs) for name, m in extra.items()}
+        for k, w in enumerate(batch):
+            conflict = w.conflict_result(cfg.conflicts)
+            row = {
+                "recording": w.recording, "scenario": w.scenario, "start_frame": int(w.start_frame),
+                "n_agents": int(w.num_agents), "label": bool(conflict.label), "min_ttc": conflict.min_ttc,
+                "pet": conflict.pet,
+                "conflict_pair": "" if conflict.pair is None else "|".join(conflict.pair),
+                **scored[k], **baseline_scores(w.hist_labels),
+                **{name: o[k]["score"] for name, o in others.items()},
+            }
+            for c, values in cols.items():
+                values.append(row[c])
+        if progress is not None:
+            progress(len(batch))
+    return {c: np.asarray(v) for c, v in cols.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class ScreenJob:
+    """What a worker process needs to score shards (picklable)."""
+
+    model: str
+    extra: dict[str, str]
+    cfg: ScreenConfig
+    keep: frozenset[str] | None  # recording names / files to keep (None = all)
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(job: ScreenJob) -> None:
+    """One onnxruntime session per model per worker process, created once."""
+    _WORKER["job"] = job
+    _WORKER["model"] = OnnxScreener(job.model, job.cfg)
+    _WORKER["extra"] = {name: OnnxScreener(path, job.cfg) for name, path in job.extra.items()}
+
+
+def _keep(job: ScreenJob, name: str) -> bool:
+    from training.cache import recording_file
+
+    return job.keep is None or name in job.keep or recording_file(name) in job.keep
+
+
+def screen_shard(shard: str | Path) -> tuple[dict[str, np.ndarray], int]:
+    """Rows of one shard in a worker (after `_init_worker`), and how many windows it rejected."""
+    from training.cache import load_shard
+
+    job: ScreenJob = _WORKER["job"]
+    model = _WORKER["model"]
+    before = model.rejected
+    windows = [w for w in load_shard(shard) if _keep(job, w.recording)]
+    cols = screen_windows(windows, model, _WORKER["extra"], job.cfg)
+    return cols, model.rejected - before
+
+
+def screen_stream(shards: Sequence[tuple[Path, int]], job: ScreenJob, progress: bool = True
+                  ) -> Iterator[tuple[dict[str, np.ndarray], int]]:
+    """(rows, rejected) of every shard as it is finished, in `job.cfg.workers` processes.
+
+    Row order across shards follows completion (the ranked table is sorted afterwards); each
+    worker holds its own sessions, so the models are loaded `workers` times, not once per shard.
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
     from tqdm import tqdm
 
-    cfg = cfg or model.cfg
-    cols: dict[str, list] = {c: [] for c in RANKED_COLUMNS if c != "rank"}
-    if no_attn is not None:
-        cols["model_no_attn"] = []
+    total = sum(n for _, n in shards)
     with tqdm(total=total, desc="screen", unit="window", disable=not progress) as bar:
-        for batch in _batches(windows, cfg.batch_size):
-            segs = [w.segment for w in batch]
-            scored = model.score(segs)
-            other = no_attn.score(segs) if no_attn is not None else None
-            for k, w in enumerate(batch):
-                conflict = label_window(WindowTracks.from_window(w), cfg.conflicts)
-                cols["recording"].append(w.recording)
-                cols["scenario"].append(w.scenario)
-                cols["start_frame"].append(int(w.start_frame))
-                cols["n_agents"].append(int(w.num_agents))
-                cols["score"].append(scored[k][0])
-                cols["driver"].append(scored[k][1])
-                cols["label"].append(bool(conflict.label))
-                cols["min_ttc"].append(conflict.min_ttc)
-                cols["pet"].append(conflict.pet)
-                cols["conflict_pair"].append("" if conflict.pair is None else "|".join(conflict.pair))
-                for col, value in baseline_scores(w.hist_labels).items():
-                    cols[col].append(value)
-                if other is not None:
-                    cols["model_no_attn"].append(other[k][0])
-            bar.update(len(batch))
-    return cols
+        if job.cfg.workers <= 1 or len(shards) <= 1:
+            _init_worker(job)
+            for shard, n in shards:
+                cols, rejected = screen_shard(shard)
+                bar.update(n)
+                yield cols, rejected
+            return
+        pool = ProcessPoolExecutor(max_workers=job.cfg.workers, initializer=_init_worker, initargs=(job,))
+        with pool:
+            futures = {pool.submit(screen_shard, str(shard)): n for shard, n in shards}
+            for fut in as_completed(futures):
+                cols, rejected = fut.result()
+                bar.update(futures[fut])
+                yield cols, rejected
 
 
-def rank_columns(cols: dict[str, list]) -> dict[str, np.ndarray]:
+# --------------------------------------------------------------------------------------------
+# the ranked table: rows appended as they come, sorted once at the end
+# --------------------------------------------------------------------------------------------
+
+
+def _schema(columns: Sequence[str], metadata: dict[str, Any] | None = None):
+    import pyarrow as pa
+
+    kinds = {"int64": pa.int64(), "bool": pa.bool_(), "string": pa.string()}
+    fields = [pa.field(c, kinds.get(COLUMN_TYPES.get(c, ""), pa.float64())) for c in columns]
+    meta = None if metadata is None else {METADATA_KEY: json.dumps(metadata, sort_keys=True).encode()}
+    return pa.schema(fields, metadata=meta)
+
+
+class RankedWriter:
+    """Appends row batches to `<out>.partial.parquet`; `finish` sorts them into `out` (atomic)."""
+
+    def __init__(self, out: str | Path, columns: Sequence[str]) -> None:
+        import pyarrow.parquet as pq
+
+        self.out = Path(out)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.columns = [c for c in columns if c != "rank"]
+        self.partial = self.out.with_name(f".{self.out.name}.{os.getpid()}.partial.parquet")
+        self._writer = pq.ParquetWriter(self.partial, _schema(self.columns))
+        self.rows = 0
+
+    def add(self, cols: dict[str, np.ndarray]) -> None:
+        import pyarrow as pa
+
+        n = len(cols["score"])
+        if n == 0:
+            return
+        schema = _schema(self.columns)
+        arrays = [pa.array(_plain(cols[c]), type=schema.field(c).type) for c in self.columns]
+        self._writer.write_table(pa.Table.from_arrays(arrays, schema=schema))
+        self.rows += n
+
+    def finish(self, meta: dict[str, Any]) -> Path:
+        """Sort by score (descending; ties: recording, start frame), add `rank`, write `out`."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        self._writer.close()
+        table = pq.read_table(self.partial)
+        order = rank_order(table.column("score").to_numpy(),
+                           table.column("recording").to_numpy(zero_copy_only=False),
+                           table.column("start_frame").to_numpy())
+        table = table.take(pa.array(order))
+        table = table.add_column(0, pa.field("rank", pa.int64()), pa.array(np.arange(1, len(order) + 1)))
+        table = table.replace_schema_metadata({METADATA_KEY: json.dumps(meta, sort_keys=True).encode()})
+        tmp = self.out.with_name(f".{self.out.name}.{os.getpid()}.tmp")
+        pq.write_table(table, tmp)
+        os.replace(tmp, self.out)
+        self.partial.unlink(missing_ok=True)
+        return self.out
+
+    def abort(self) -> None:
+        self._writer.close()
+        self.partial.unlink(missing_ok=True)
+
+
+def _plain(values: np.ndarray) -> Any:
+    v = np.asarray(values)
+    return v.tolist() if v.dtype.kind in "OU" else v
+
+
+def rank_order(score: np.ndarray, recording: np.ndarray, start_frame: np.ndarray) -> np.ndarray:
+    """Indices by score descending (NaN last), ties by recording then start frame."""
+    score = np.asarray(score, dtype=np.float64)
+    return np.lexsort((np.asarray(start_frame), np.asarray(recording).astype(str), -score))
+
+
+def rank_columns(cols: dict[str, Sequence]) -> dict[str, np.ndarray]:
     """Sort by score (descending; ties by recording, start frame) and add `rank` (1 = riskiest)."""
     arrays = {k: np.asarray(v) for k, v in cols.items()}
     n = len(arrays["score"])
     if n == 0:
         return {"rank": np.zeros(0, np.int64), **arrays}
-    order = np.lexsort((arrays["start_frame"], arrays["recording"], -arrays["score"].astype(np.float64)))
+    order = rank_order(arrays["score"], arrays["recording"], arrays["start_frame"])
     out = {"rank": np.arange(1, n + 1, dtype=np.int64)}
     out.update({k: v[order] for k, v in arrays.items()})
     return out
 
 
 def write_ranked(ranked: dict[str, np.ndarray], out: str | Path, meta: dict[str, Any]) -> Path:
-    """Parquet with the ranked rows; `meta` (methods, aggregation, models) in the schema metadata."""
+    """Parquet with already-ranked rows; `meta` (methods, aggregation, models) in the schema metadata."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    types = {"rank": pa.int64(), "start_frame": pa.int64(), "n_agents": pa.int64(), "label": pa.bool_(),
-             "recording": pa.string(), "scenario": pa.string(), "driver": pa.string(),
-             "conflict_pair": pa.string()}
-    fields, arrays = [], []
-    for name, values in ranked.items():
-        t = types.get(name, pa.float64())
-        fields.append(pa.field(name, t))
-        arrays.append(pa.array(values.tolist() if values.dtype.kind in "OU" else values, type=t))
-    schema = pa.schema(fields, metadata={METADATA_KEY: json.dumps(meta, sort_keys=True).encode()})
+    schema = _schema(list(ranked), meta)
+    arrays = [pa.array(_plain(ranked[c]), type=schema.field(c).type) for c in ranked]
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_arrays(arrays, schema=schema), out)
@@ -356,16 +542,17 @@ def read_ranked(path: str | Path) -> tuple[Any, dict[str, Any]]:
     return table.to_pandas(), meta
 
 
-def screen_metadata(model: OnnxScreener, no_attn: OnnxScreener | None, cfg: ScreenConfig,
-                    paths: Sequence[str | Path]) -> dict[str, Any]:
+def screen_metadata(model: OnnxScreener, extra: dict[str, OnnxScreener], cfg: ScreenConfig,
+                    paths: Sequence[str | Path], overlap: Sequence[str] = ()) -> dict[str, Any]:
     """What produced the table (stored in the Parquet schema metadata, read by the report)."""
 
     from model.checksum import sha256_file
 
-    def ident(m: OnnxScreener) -> dict[str, str]:
-        return {"path": str(m.path), "sha256": sha256_file(m.path)}
+    def ident(m: OnnxScreener) -> dict[str, Any]:
+        return {"path": str(m.path), "sha256": sha256_file(m.path),
+                "combiner_calibrated": m.combiner.calibrated}
 
-    methods = ["score"] + (["model_no_attn"] if no_attn is not None else []) + list(BASELINES)
+    methods = ["score", *EVIDENCE, *[c for c in EXTRA_MODELS if c in extra], *BASELINES]
     return {
         "methods": methods,
         "method_labels": {m: METHOD_LABELS[m] for m in methods},
@@ -373,6 +560,7 @@ def screen_metadata(model: OnnxScreener, no_attn: OnnxScreener | None, cfg: Scre
         "top_k_agents": cfg.top_k_agents,
         "conflicts": dataclasses.asdict(cfg.conflicts),
         "model": ident(model),
-        "model_no_attn": ident(no_attn) if no_attn is not None else None,
+        **{name: ident(m) for name, m in extra.items()},
         "inputs": [str(p) for p in paths],
+        "screened_training_recordings": list(overlap),
     }

@@ -46,52 +46,48 @@ def screen_command(
                                      "must be built (default: maps/ beside recorded_trackfiles/)."),
     labels: Path | None = typer.Option(None, "--labels", help="`riskscreen label` table to reuse when "
                                        "building missing shards."),
-    aggregation: str = typer.Option("max", "--aggregation", help="Scenario score from the per-agent, "
-                                    "per-step mode-weighted risk: max | mean | topk-mean (mean of the "
+    aggregation: str = typer.Option("fused", "--aggregation", help="Scenario score: fused (the model's "
+                                    "calibrated combiner, as the service; default) or, from the per-agent "
+                                    "per-step mode-weighted risk, max | mean | topk-mean (mean of the "
                                     "--top-k largest per-agent peaks)."),
     top_k: int = typer.Option(3, "--top-k", min=1, help="Agents averaged by --aggregation topk-mean."),
     batch_size: int = typer.Option(32, "--batch-size", min=1, help="Windows per onnxruntime call."),
     no_attn_model: Path | None = typer.Option(None, "--no-attn-model", help="The w/o-cross-attention "
                                               "model, scored as one more method."),
+    no_conflict_model: Path | None = typer.Option(None, "--no-conflict-model", help="The w/o-conflict-head "
+                                                  "model, scored as one more method."),
     split: Path | None = typer.Option(None, "--split", help="split.json of a training run: keep only its "
                                       "validation recordings."),
     val_fraction: float | None = typer.Option(None, "--val-fraction", help="Keep only the validation "
                                               "files of split_by_recording over PATH (as `train` does)."),
     split_seed: int = typer.Option(0, "--split-seed", help="Seed of --val-fraction's split."),
-    workers: int = typer.Option(1, "--workers", "-j", min=1, help="Processes for building missing shards."),
-    threads: int = typer.Option(1, "--threads", min=1, help="onnxruntime intra-op threads."),
+    workers: int = typer.Option(1, "--workers", "-j", min=1, help="Processes building missing shards and "
+                                "scoring windows (one onnxruntime session per model per process)."),
+    threads: int = typer.Option(1, "--threads", min=1, help="onnxruntime intra-op threads per process."),
     report: Path | None = typer.Option(None, "--report", help="Also write `riskscreen report` into this "
                                        "folder (with the example figure, from --model and --cache-dir)."),
 ) -> None:
     """Rank windows by predicted risk (see SCREEN_HELP)."""
-    import numpy as np
-
     from risk_labels.recordings import find_recording_files, recording_name
     from training.cache import recording_file
-    from training.screen import (
-        OnnxScreener,
-        ScreenConfig,
-        iter_shard_windows,
-        rank_columns,
-        screen_metadata,
-        screen_windows,
-        window_shards,
-        write_ranked,
-    )
+    from training.screen import OnnxScreener, ScreenConfig, ScreenJob, window_shards
 
     try:
         cfg = ScreenConfig(aggregation=aggregation, top_k_agents=top_k, batch_size=batch_size,
-                           threads=threads)
+                           threads=threads, workers=workers)
     except ValueError as exc:
         raise fail(str(exc)) from None
     require_inputs(paths, maps=maps, labels=labels)
+    extra_paths = {name: p for name, p in (("model_no_attn", no_attn_model),
+                                           ("model_no_conflict", no_conflict_model)) if p is not None}
     try:
         scorer = OnnxScreener(model, cfg)
-        other = OnnxScreener(no_attn_model, cfg) if no_attn_model is not None else None
+        extra = {name: OnnxScreener(p, cfg) for name, p in extra_paths.items()}
     except (FileNotFoundError, ValueError) as exc:
         raise fail(str(exc)) from None
-    if other is not None and other.feature_cfg.history != scorer.feature_cfg.history:
-        raise fail("--no-attn-model uses another history length than --model")
+    for name, other in extra.items():
+        if other.feature_cfg.history != scorer.feature_cfg.history:
+            raise fail(f"{other.path} ({name}) uses another history length than --model")
     files = sorted({f.resolve() for p in paths for f in find_recording_files(p)})
     if not files:
         raise fail(f"no recording files under {', '.join(map(str, paths))}")
@@ -103,31 +99,57 @@ def screen_command(
     files = [f for f in files if keep(recording_name(f)[0])]
     if not files:
         raise fail("no recording file under PATH is in the requested split")
+    overlap = sorted({recording_name(f)[0] for f in files} & scorer.training_recordings)
+    if overlap:
+        typer.secho(f"Warning: {len(overlap)} of the {len(files)} screened files were among the model's "
+                    f"training recordings (e.g. {overlap[0]}): their scores are not a fair evaluation",
+                    err=True, fg="yellow")
     try:
         shards = window_shards(files, cache_dir, scorer.feature_cfg, maps_dir=maps, labels_table=labels,
                                workers=workers)
     except (FileNotFoundError, ValueError) as exc:
         raise fail(str(exc)) from None
-    total = sum(n for _, n in shards)
-    cols = screen_windows(iter_shard_windows(shards, keep), scorer, other, cfg, total=total)
-    ranked = rank_columns(cols)
-    n = len(ranked["score"])
-    if n == 0:
-        raise fail("no windows: the recordings are shorter than history + future frames")
-    write_ranked(ranked, out, screen_metadata(scorer, other, cfg, paths))
-    pos = int(ranked["label"].sum())
-    for m in (scorer, other):
-        if m is not None and m.rejected:
-            typer.secho(f"Warning: {m.rejected} windows rejected by the feature builder of {m.path.name} "
-                        "(scored NaN, ranked last by the report)", err=True, fg="yellow")
-    for col in ("score", "model_no_attn"):
-        bad = int(np.isnan(ranked[col]).sum()) if col in ranked else 0
-        if bad:
-            typer.secho(f"Warning: {bad} windows have a NaN {col} (non-finite model outputs)", err=True,
-                        fg="yellow")
+    job = ScreenJob(model=str(model), extra={k: str(v) for k, v in extra_paths.items()}, cfg=cfg,
+                    keep=None if keep_names is None else frozenset(keep_names))
+    n, pos, rejected, nan_scores = _stream_to_table(shards, job, out, scorer, extra, paths, overlap)
+    if rejected:
+        typer.secho(f"Warning: {rejected} windows rejected by the feature builder (scored NaN, ranked last "
+                    "by the report)", err=True, fg="yellow")
+    if nan_scores:
+        typer.secho(f"Warning: {nan_scores} windows have a NaN score (non-finite model outputs)", err=True,
+                    fg="yellow")
     typer.echo(f"{n} windows from {len(files)} files, {pos} positive ({pos / n:.1%}) -> {out}")
     if report is not None:
         report_command(out, report, model=model, cache_dir=cache_dir)
+
+
+def _stream_to_table(shards, job, out: Path, scorer, extra, paths, overlap) -> tuple[int, int, int, int]:
+    """Score every shard (in job.cfg.workers processes), append the rows as they come, then rank.
+
+    Returns (windows, positives, rejected windows, NaN scores); fails with exit 2 and no output
+    file when there is no window at all.
+    """
+    import numpy as np
+
+    from training.screen import EXTRA_MODELS, RANKED_COLUMNS, RankedWriter, screen_metadata, screen_stream
+
+    writer = RankedWriter(out, [*RANKED_COLUMNS, *[c for c in EXTRA_MODELS if c in extra]])
+    n = pos = rejected = nan_scores = 0
+    try:
+        for cols, bad in screen_stream(shards, job):
+            writer.add(cols)
+            n += len(cols["score"])
+            pos += int(np.sum(cols["label"]))
+            rejected += bad
+            nan_scores += int(np.isnan(np.asarray(cols["score"], dtype=float)).sum())
+    except BaseException:
+        writer.abort()
+        raise
+    if n == 0:
+        writer.abort()
+        raise fail("no windows: the recordings are shorter than history + future frames")
+    writer.finish(screen_metadata(scorer, extra, job.cfg, paths, overlap))
+    return n, pos, rejected, nan_scores - rejected
 
 
 def report_command(
@@ -157,8 +179,10 @@ SCREEN_HELP = (
     "only; the label (a FLUID conflict: box TTC in [0, 2] s and observed PET in [0, 4] s for a vehicle "
     "pair in the future 3 s, parallel sideswipes excluded) comes from the ground truth.\n\n"
     "One row per window, sorted by score: rank, recording, scenario, start_frame, n_agents, score, "
-    "driver, label, min_ttc, pet, conflict_pair, physics_risk, inv_ttc, inv_thw, drac, inv_pet, podar "
-    "[, model_no_attn]. Protocol: docs/SCREENING.md."
+    "conflict_probability, driver, counterpart, peak_t_s, label, min_ttc, pet, conflict_pair, the "
+    "model's evidence (model_risk, conflict_head, pred_conflict, pred_inv_ttc), the baselines "
+    "(physics_risk, inv_ttc, inv_thw, drac, inv_pet, podar) [, model_no_attn, model_no_conflict]. "
+    "Windows are scored in --workers processes and written as they come. Protocol: docs/SCREENING.md."
 )
 SCREEN_EPILOG = (
     "Example (validation files of a run, report included): riskscreen screen "

@@ -23,7 +23,6 @@ import torch
 
 from model.features import FeatureConfig, feature_config_dict
 from model.network import INPUT_NAMES, ModelConfig, RiskPredictor, preset_config
-from risk_labels.types import AGENT_TYPES
 from training.dataset import make_loader, to_device
 from training.evaluate import evaluate_batches
 from training.losses import LossConfig, wta_loss
@@ -36,11 +35,14 @@ METRICS_FIELDS = (
     "train_traj",
     "train_risk",
     "train_mode",
+    "train_conflict",
     "val_loss",
     "val_minJointADE",
     "val_minJointFDE",
     "val_risk_mae",
     "val_risk_spearman",
+    "val_conflict_auc",
+    "val_conflict_ap",
     "lr",
     "epoch_seconds",
     "elapsed_seconds",
@@ -54,6 +56,7 @@ class TrainConfig:
 
     preset: str = "small"  # model preset (model.network.PRESETS)
     use_risk_cross_attention: bool = True  # False trains the paper's "w/o attn" ablation
+    use_conflict_head: bool = True  # False trains the "w/o conflict head" ablation
     lr: float = 4e-4  # AdamW peak learning rate
     weight_decay: float = 1e-4
     batch_size: int = 16
@@ -64,9 +67,11 @@ class TrainConfig:
     seed: int = 0
     num_threads: int = 1  # torch CPU threads (1: on a shared 2-core machine 2 threads ran 3x slower)
     device: str = "auto"  # auto | cpu | cuda
-    val_fraction: float = 0.15  # recording files held out for validation (per scenario)
+    val_fraction: float = 0.15  # recording files held out as the test set (per scenario; training.splits)
+    dev_fraction: float = 0.15  # of the rest: files that pick the checkpoint and fit the fused score
+    holdout_scenario: str = ""  # a scenario folder left out entirely (evaluation 2); "" = none
     max_windows: int = 0  # training windows (seeded random subset); 0 = all
-    max_val_windows: int = 2000  # validation windows (seeded random subset); 0 = all
+    max_val_windows: int = 2000  # dev windows validated per epoch (seeded random subset); 0 = all
     max_minutes: float = 0.0  # wall-clock budget for training; 0 = none
     agent_bucket: int = 8  # agent axis padded to multiples of this
     polyline_bucket: int = 16  # polyline axis padded to multiples of this
@@ -75,17 +80,14 @@ class TrainConfig:
 
 
 def model_config_for(cfg: TrainConfig, fcfg: FeatureConfig) -> ModelConfig:
-    """The preset sized to the feature config (H, F, dt, attribute widths)."""
-    from model.features import POLYLINE_TYPES
-
+    """The preset sized to the feature config (H, F, dt; attribute widths come from model.features)."""
     return preset_config(
         cfg.preset,
         history_steps=fcfg.history,
         future_steps=fcfg.future,
         hist_dt=fcfg.dt,
-        agent_attr_dim=2 + len(AGENT_TYPES),
-        map_attr_dim=len(POLYLINE_TYPES),
         use_risk_cross_attention=cfg.use_risk_cross_attention,
+        use_conflict_head=cfg.use_conflict_head,
     )
 
 
@@ -146,6 +148,7 @@ def train(
     command: str = "",
     progress: bool = True,
     max_steps: int | None = None,
+    training_recordings: list[str] | None = None,
 ) -> TrainResult:
     """Train and validate; checkpoints `last.pt` (every epoch) and `best.pt` (lowest val FDE)
     plus `metrics.csv` under `out_dir`. `max_steps` caps optimiser steps (tests)."""
@@ -203,6 +206,7 @@ def train(
                 "best_fde": best_fde,
                 "metrics": metrics,
                 "training_data": training_data,
+                "training_recordings": list(training_recordings or []),
                 "command": command,
                 "torch_rng": torch.get_rng_state(),
             },
@@ -228,7 +232,7 @@ def train(
             agent_bucket=cfg.agent_bucket,
             polyline_bucket=cfg.polyline_bucket,
         )
-        sums = {"total": 0.0, "traj": 0.0, "risk": 0.0, "mode": 0.0}
+        sums = {"total": 0.0, "traj": 0.0, "risk": 0.0, "mode": 0.0, "conflict": 0.0}
         n_batches = skipped = 0
         bar = tqdm(
             loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=not progress, leave=False
@@ -282,6 +286,8 @@ def train(
             "val_minJointFDE": overall.get("minJointFDE", math.nan),
             "val_risk_mae": overall.get("risk_mae", math.nan),
             "val_risk_spearman": overall.get("risk_spearman", math.nan),
+            "val_conflict_auc": overall.get("conflict_auc", math.nan),
+            "val_conflict_ap": overall.get("conflict_ap", math.nan),
             "val_loss": overall.get("loss", math.nan),
         }
         row = {
@@ -306,6 +312,7 @@ def train(
             tqdm.write(
                 f"epoch {epoch + 1}: train loss {row['train_loss']:.4f}, val minJointADE "
                 f"{metrics['val_minJointADE']:.3f} m, minJointFDE {metrics['val_minJointFDE']:.3f} m, "
-                f"risk MAE {metrics['val_risk_mae']:.4f}, {row['epoch_seconds']:.0f} s"
+                f"risk MAE {metrics['val_risk_mae']:.4f}, conflict AUC {metrics['val_conflict_auc']:.3f} "
+                f"AP {metrics['val_conflict_ap']:.3f}, {row['epoch_seconds']:.0f} s"
             )
     return TrainResult(out, last_path, best_path, step, epochs_done, last_metrics, elapsed)

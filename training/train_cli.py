@@ -71,17 +71,29 @@ def train_command(
     no_risk_attention: bool = typer.Option(
         False, "--no-risk-attention", help="Train the 'w/o attn' ablation (no risk cross-attention)."
     ),
+    no_conflict_head: bool = typer.Option(
+        False, "--no-conflict-head", help="Train the 'w/o conflict head' ablation (no conflict loss)."
+    ),
+    holdout_scenario: str | None = typer.Option(
+        None, "--holdout-scenario", help="Leave this scenario folder out of training entirely and make "
+        "it the test set (evaluation 2: an unseen location), e.g. DR_USA_Roundabout_FT."
+    ),
     device: str | None = typer.Option(None, "--device", help="auto | cpu | cuda."),
     num_threads: int | None = typer.Option(None, "--num-threads", min=1, help="torch CPU threads."),
     seed: int | None = typer.Option(None, "--seed"),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/last.pt (same config)."),
     export: Path | None = typer.Option(None, "--export", help="Also export best.pt to this ONNX path."),
 ) -> None:
-    """Train the risk-aware predictor on the window cache, validating on held-out recording files."""
-    import json
+    """Train the risk-aware predictor on the window cache.
 
-    from training.cache import split_by_recording
+    Recording files are split three ways (training.splits): test (held-out files, or every file of
+    --holdout-scenario) is never seen; dev picks the checkpoint (and later fits the fused score);
+    the rest trains. OUT/split.json lists all three ("val" = the test files, what `screen --split`
+    and `evaluate --split` read).
+    """
+    from training.cache import recording_file
     from training.dataset import load_windows
+    from training.splits import make_split
     from training.train import train
 
     cfg, fcfg = _load_configs(
@@ -97,18 +109,26 @@ def train_command(
         num_threads=num_threads,
         seed=seed,
         use_risk_cross_attention=False if no_risk_attention else None,
+        use_conflict_head=False if no_conflict_head else None,
+        holdout_scenario=holdout_scenario,
     )
     names = _check_cache(cache_dir, fcfg)
-    train_names, val_names = split_by_recording(names, cfg.val_fraction, seed=cfg.seed)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "split.json").write_text(json.dumps({"train": train_names, "val": val_names}, indent=1))
-    typer.echo(f"{len(train_names)} training and {len(val_names)} validation recordings")
-    train_w = load_windows(cache_dir, train_names, cfg.max_windows or None, seed=cfg.seed)
-    val_w = load_windows(cache_dir, val_names, cfg.max_val_windows or None, seed=cfg.seed + 1)
-    typer.echo(f"{len(train_w)} training windows, {len(val_w)} validation windows")
+    try:
+        split = make_split(names, cfg.holdout_scenario or None, test_fraction=cfg.val_fraction,
+                           dev_fraction=cfg.dev_fraction, seed=cfg.seed)
+    except ValueError as exc:
+        raise fail(str(exc)) from None
+    split.write(out / "split.json")
+    typer.echo(f"{len(split.train)} training, {len(split.dev)} dev and {len(split.test)} test recordings"
+               + (f" (test = unseen scenario {split.holdout_scenario})" if split.holdout_scenario else ""))
+    train_w = load_windows(cache_dir, split.train, cfg.max_windows or None, seed=cfg.seed)
+    val_w = load_windows(cache_dir, split.dev, cfg.max_val_windows or None, seed=cfg.seed + 1)
+    typer.echo(f"{len(train_w)} training windows, {len(val_w)} dev windows")
     data = (
-        f"{cache_dir}: {len(train_w)} training windows from {len(train_names)} recordings, "
-        f"{len(val_w)} validation windows from {len(val_names)} held-out recordings"
+        f"{cache_dir}: {len(train_w)} training windows from {len(split.train)} recordings; checkpoint "
+        f"chosen on {len(val_w)} dev windows from {len(split.dev)} other training-side recordings; "
+        f"{len(split.test)} test recordings never seen"
+        + (f" (scenario {split.holdout_scenario} left out)" if split.holdout_scenario else "")
     )
     try:
         res = train(
@@ -120,6 +140,7 @@ def train_command(
             resume=resume,
             training_data=data,
             command=shlex.join(["riskscreen", *sys.argv[1:]]),
+            training_recordings=sorted({recording_file(n) for n in split.train + split.dev}),
         )
     except (ValueError, FileNotFoundError) as exc:
         raise fail(str(exc)) from None
@@ -200,14 +221,38 @@ def evaluate_command(
 def export_command(
     checkpoint: Path = typer.Argument(..., help="A training checkpoint (.pt), e.g. runs/train/best.pt."),
     out: Path = typer.Option(..., "--out", "-o", help="ONNX file to write (a model card goes next to it)."),
+    fit_split: Path | None = typer.Option(
+        None, "--fit-split", help="split.json of the run: fit the fused scenario score on its 'dev' "
+        "recordings (never the test files) and store it in the model. Without it the model has no "
+        "calibrated combiner (its score is a monotone function of the predicted risk only)."
+    ),
+    cache_dir: Path = typer.Option(Path(".cache/windows"), "--cache-dir",
+                                   help="Window cache for --fit-split."),
+    fit_max_windows: int = typer.Option(0, "--fit-max-windows", min=0, help="Seeded subset of dev windows "
+                                        "for the fit; 0 = all."),
 ) -> None:
     """Export a checkpoint to ONNX (dynamo exporter, dynamic batch/agent/polyline axes) + model card."""
+    import json
+
     from model.export import export_checkpoint, sha256_file
 
     try:
         path = export_checkpoint(checkpoint, out)
     except (FileNotFoundError, ValueError) as exc:
         raise fail(str(exc)) from None
+    if fit_split is not None:
+        from training.fuse import fit_and_store
+
+        try:
+            dev = json.loads(fit_split.read_text())["dev"]
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise fail(f"--fit-split {fit_split}: not a split.json with a 'dev' list ({exc})") from None
+        try:
+            comb = fit_and_store(path, cache_dir, dev, fit_max_windows or None)
+        except (FileNotFoundError, ValueError) as exc:
+            raise fail(f"--fit-split: {exc}") from None
+        weights = ", ".join(f"{f} {w:+.3f}" for f, w in zip(comb.features, comb.weights, strict=True))
+        typer.echo(f"fused score fitted on {comb.fitted_on}: {weights}")
     typer.echo(f"wrote {path} (sha256 {sha256_file(path)}) and its model card")
 
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from model.features import FeatureConfig, Polyline, Segment, prepare_polylines, scene_origin
 from model.maps import MapData
+from risk_labels.conflict_rule import ConflictConfig, ConflictResult, WindowTracks, label_window
 from risk_labels.pipeline import METRIC_NAMES
 from risk_labels.types import Recording
 
@@ -40,10 +41,26 @@ class Window:
     length: np.ndarray  # (N,) m
     width: np.ndarray  # (N,) m
     hist_labels: dict[str, np.ndarray]  # metric -> (N,) label at the last history frame (NaN = none)
+    conflict: ConflictResult | None = None  # FLUID label under the default ConflictConfig (cut time)
 
     @property
     def num_agents(self) -> int:
         return int(self.track_ids.shape[0])
+
+    def conflict_result(self, cfg: ConflictConfig | None = None) -> ConflictResult:
+        """The window's conflict label: the stored one for the default rule, else computed."""
+        if self.conflict is not None and (cfg is None or cfg == ConflictConfig()):
+            return self.conflict
+        result = label_window(WindowTracks.from_window(self), cfg)
+        if cfg is None or cfg == ConflictConfig():
+            self.conflict = result
+        return result
+
+    def conflict_agents(self) -> np.ndarray:
+        """(N,) bool: agents in some conflicting pair of the window's future (conflict-head target)."""
+        mask = np.zeros(self.num_agents, dtype=bool)
+        mask[list(self.conflict_result().agents)] = True
+        return mask
 
 
 def window_starts(num_frames: int, cfg: FeatureConfig) -> np.ndarray:
@@ -120,26 +137,26 @@ def windows_from_recording(
             polylines=polylines,
         )
         risk = np.asarray(labels["risk"], dtype=np.float64)[ag, fs]
-        out.append(
-            Window(
-                recording=rec.name,
-                scenario=rec.scenario,
-                start_frame=int(rec.frame_ids[s]),
-                segment=seg,
-                track_ids=rec.track_ids[ag].astype(np.int64),
-                future_xy=np.stack([take(rec.x, fs, fv), take(rec.y, fs, fv)], axis=-1),
-                future_valid=fv.copy(),
-                future_risk=np.where(fv, risk, np.nan),
-                future_psi=take(rec.psi, fs, fv),
-                future_vx=take(rec.vx, fs, fv),
-                future_vy=take(rec.vy, fs, fv),
-                length=seg.length.copy(),
-                width=seg.width.copy(),
-                hist_labels={
-                    m: np.asarray(labels[m], dtype=np.float64)[ag, last].copy()
-                    for m in LABEL_METRICS
-                    if m in labels
-                },
-            )
+        win = Window(
+            recording=rec.name,
+            scenario=rec.scenario,
+            start_frame=int(rec.frame_ids[s]),
+            segment=seg,
+            track_ids=rec.track_ids[ag].astype(np.int64),
+            future_xy=np.stack([take(rec.x, fs, fv), take(rec.y, fs, fv)], axis=-1),
+            future_valid=fv.copy(),
+            future_risk=np.where(fv, risk, np.nan),
+            future_psi=take(rec.psi, fs, fv),
+            future_vx=take(rec.vx, fs, fv),
+            future_vy=take(rec.vy, fs, fv),
+            length=seg.length.copy(),
+            width=seg.width.copy(),
+            hist_labels={
+                m: np.asarray(labels[m], dtype=np.float64)[ag, last].copy()
+                for m in LABEL_METRICS
+                if m in labels
+            },
         )
+        win.conflict_result()
+        out.append(win)
     return out

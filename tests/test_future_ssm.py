@@ -1,0 +1,183 @@
+"""Predicted-future SSMs (model.future_ssm) against a plain-loop oracle built on the label's own
+reference implementation (training.conflicts.label_window_reference), mode by mode."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from model.features import Segment
+from model.future_ssm import MIN_HEADING_SPEED, MIN_TTC_S, future_ssm
+from risk_labels.conflict_rule import ConflictConfig, WindowTracks
+from training.conflicts import _ttc_reference, label_window_reference
+
+DT = 0.1
+H, F = 10, 30
+
+
+def _segment(x, y, vx, vy, psi, types, valid=None) -> Segment:
+    n = len(types)
+    return Segment(id="s", dt=DT, agent_ids=[f"a{i}" for i in range(n)], agent_types=list(types),
+                   length=np.full(n, 4.5), width=np.full(n, 1.8), x=np.asarray(x, float),
+                   y=np.asarray(y, float), vx=np.asarray(vx, float), vy=np.asarray(vy, float),
+                   heading=np.asarray(psi, float),
+                   valid=np.ones((n, H), bool) if valid is None else np.asarray(valid, bool), polylines=[])
+
+
+def _straight(start, velocity, steps, dt=DT):
+    t = np.arange(steps) * dt
+    return start[0] + velocity[0] * t, start[1] + velocity[1] * t
+
+
+def _loop_states(xy_mode, last_xy, last_psi):
+    """Velocities by finite differences and headings carried while slow, one step at a time."""
+    n, f = xy_mode.shape[:2]
+    vx, vy, psi = np.zeros((n, f)), np.zeros((n, f)), np.zeros((n, f))
+    for a in range(n):
+        prev, heading = last_xy[a], last_psi[a]
+        for s in range(f):
+            v = (xy_mode[a, s] - prev) / DT
+            if math.hypot(v[0], v[1]) >= MIN_HEADING_SPEED:
+                heading = math.atan2(v[1], v[0])
+            vx[a, s], vy[a, s], psi[a, s] = v[0], v[1], heading
+            prev = xy_mode[a, s]
+    return vx, vy, psi
+
+
+def _mode_tracks(seg, future, k, agents):
+    last = H - 1
+    xy = future[agents, k]
+    vx, vy, psi = _loop_states(xy, np.stack([seg.x[agents, last], seg.y[agents, last]], -1),
+                               seg.heading[agents, last])
+    return WindowTracks(
+        agent_ids=[seg.agent_ids[a] for a in agents], agent_types=[seg.agent_types[a] for a in agents],
+        length=seg.length[agents], width=seg.width[agents],
+        x=np.concatenate([seg.x[agents], xy[..., 0]], 1), y=np.concatenate([seg.y[agents], xy[..., 1]], 1),
+        vx=np.concatenate([seg.vx[agents], vx], 1), vy=np.concatenate([seg.vy[agents], vy], 1),
+        psi=np.concatenate([seg.heading[agents], psi], 1),
+        valid=np.concatenate([seg.valid[agents], np.ones((len(agents), F), bool)], 1), n_history=H, dt=DT)
+
+
+def _loop_pair_inv_ttc(tracks, cfg):
+    """{(a, b): min over future frames of TTC} with the reference's vertex-edge TTC and sideswipe rule."""
+    out = {}
+    veh = [i for i, t in enumerate(tracks.agent_types) if t in cfg.vehicle_types]
+    for p in range(len(veh)):
+        for q in range(p + 1, len(veh)):
+            a, b = veh[p], veh[q]
+            best = math.inf
+            for f in range(H, H + F):
+                dpsi = abs((tracks.psi[a, f] - tracks.psi[b, f] + math.pi) % (2 * math.pi) - math.pi)
+                mean = math.atan2(math.sin(tracks.psi[a, f]) + math.sin(tracks.psi[b, f]),
+                                  math.cos(tracks.psi[a, f]) + math.cos(tracks.psi[b, f]))
+                lat = abs(-(tracks.x[b, f] - tracks.x[a, f]) * math.sin(mean)
+                          + (tracks.y[b, f] - tracks.y[a, f]) * math.cos(mean))
+                if dpsi <= math.radians(cfg.parallel_heading_deg) + 1e-12 and lat >= 1.8:
+                    continue
+                def state(k, f=f):
+                    return (tracks.x[k, f], tracks.y[k, f], tracks.psi[k, f], tracks.vx[k, f],
+                            tracks.vy[k, f], 4.5, 1.8)
+
+                t = _ttc_reference(state(a), state(b))
+                best = min(best, t)
+            out[(a, b)] = best if best <= cfg.ttc_horizon_s else math.inf
+    return out
+
+
+def _random_scene(rng, n, k_modes, crossing=True):
+    """n cars: a crossing pair aimed at the same point plus wanderers; K noisy futures each."""
+    x, y, vx, vy, psi = (np.zeros((n, H)) for _ in range(5))
+    future = np.zeros((n, k_modes, F, 2))
+    for a in range(n):
+        if crossing and a < 2:
+            heading = 0.0 if a == 0 else math.pi / 2
+            speed = 8.0
+            start = np.array([-speed * 2.0, 0.0]) if a == 0 else np.array([0.0, -speed * 2.0])
+        else:
+            heading = rng.uniform(-math.pi, math.pi)
+            speed = rng.uniform(0.0, 12.0)
+            start = rng.uniform(-30, 30, 2)
+        v = speed * np.array([math.cos(heading), math.sin(heading)])
+        hx, hy = _straight(start - v * H * DT, v, H)
+        x[a], y[a], vx[a], vy[a], psi[a] = hx, hy, v[0], v[1], heading
+        for k in range(k_modes):
+            turn = rng.normal(0, 0.15)
+            direction = np.array([math.cos(heading + turn), math.sin(heading + turn)])
+            vk = speed * rng.uniform(0.6, 1.2) * direction
+            fx, fy = _straight(np.array([hx[-1], hy[-1]]) + vk * DT, vk, F)
+            future[a, k] = np.stack([fx, fy], -1) + rng.normal(0, 0.05, (F, 2))
+    types = ["car"] * n
+    if n > 3:
+        types[3] = "pedestrian"  # never part of a vehicle conflict
+    return _segment(x, y, vx, vy, psi, types), future
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
+def test_future_ssm_matches_the_label_reference_mode_by_mode(seed):
+    rng = np.random.default_rng(seed)
+    n, k_modes = 6, 4
+    seg, future = _random_scene(rng, n, k_modes)
+    probs = rng.dirichlet(np.ones(k_modes))
+    real = np.ones(n, bool)
+    real[5] = False  # not present at the last frame: neither predicted nor paired
+    cfg = ConflictConfig()
+    got = future_ssm(seg, future, probs, real, DT, cfg)
+    agents = np.flatnonzero(real)
+    want_prob, want_agent, want_inv = 0.0, np.zeros(n), 0.0
+    pair_inv = {}
+    for k in range(k_modes):
+        tracks = _mode_tracks(seg, future, k, agents)
+        res = label_window_reference(tracks, cfg)
+        if res.label:
+            want_prob += probs[k]
+            want_agent[agents[list(res.agents)]] += probs[k]
+        ttcs = _loop_pair_inv_ttc(tracks, cfg)
+        inv = {pair: (1 / max(t, MIN_TTC_S) if math.isfinite(t) else 0.0) for pair, t in ttcs.items()}
+        want_inv += probs[k] * max(inv.values(), default=0.0)
+        for (a, b), v in inv.items():
+            pair_inv[(agents[a], agents[b])] = pair_inv.get((agents[a], agents[b]), 0.0) + probs[k] * v
+    assert got.conflict_probability == pytest.approx(want_prob, abs=1e-12)
+    np.testing.assert_allclose(got.agent_conflict, want_agent, atol=1e-12)
+    assert got.inv_ttc == pytest.approx(want_inv, rel=1e-6, abs=1e-9)
+    for a, b, v in zip(got.pair_a, got.pair_b, got.pair_inv_ttc, strict=True):
+        assert v == pytest.approx(pair_inv[(a, b)], rel=1e-6, abs=1e-9)
+    assert 3 not in got.pair_a and 3 not in got.pair_b  # the pedestrian
+    assert got.agent_conflict[5] == 0
+
+
+def test_a_crossing_pair_conflicts_and_names_its_peak():
+    rng = np.random.default_rng(7)
+    seg, future = _random_scene(rng, 2, 1)
+    # exact straight futures at constant speed: both reach the origin at 2 s
+    for a in range(2):
+        v = np.array([seg.vx[a, -1], seg.vy[a, -1]])
+        fx, fy = _straight(np.array([seg.x[a, -1], seg.y[a, -1]]) + v * DT, v, F)
+        future[a, 0] = np.stack([fx, fy], -1)
+    got = future_ssm(seg, future, np.ones(1), np.ones(2, bool), DT)
+    assert got.conflict_probability == 1.0
+    assert got.best_pair() == 0
+    assert 0.0 < got.pair_peak_t_s[0] <= 2.0
+
+
+def test_parallel_platoon_and_stopped_queue_do_not_conflict():
+    n = 4
+    x, y = np.zeros((n, H)), np.zeros((n, H))
+    vx, vy, psi = np.zeros((n, H)), np.zeros((n, H)), np.zeros((n, H))
+    future = np.zeros((n, 1, F, 2))
+    for a in range(n):  # a platoon at 10 m/s, 25 m apart, one lane
+        hx, hy = _straight(np.array([-25.0 * a - 10 * H * DT, 0.0]), np.array([10.0, 0.0]), H)
+        x[a], y[a], vx[a] = hx, hy, 10.0
+        fx, fy = _straight(np.array([hx[-1] + 1.0, 0.0]), np.array([10.0, 0.0]), F)
+        future[a, 0] = np.stack([fx, fy], -1)
+    platoon = future_ssm(_segment(x, y, vx, vy, psi, ["car"] * n), future, np.ones(1), np.ones(n, bool), DT)
+    assert platoon.conflict_probability == 0.0
+    queue_x = np.repeat((-7.0 * np.arange(n))[:, None], H, 1)
+    still = np.repeat(queue_x[:, -1:, None], F, 1)[:, None]
+    still = np.concatenate([still, np.zeros_like(still)], -1)
+    zeros = np.zeros((n, H))
+    queue = future_ssm(_segment(queue_x, zeros, zeros, zeros, psi, ["car"] * n), still, np.ones(1),
+                       np.ones(n, bool), DT)
+    assert queue.conflict_probability == 0.0 and queue.inv_ttc == 0.0
+    assert queue.best_pair() is None
