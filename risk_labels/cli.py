@@ -12,7 +12,7 @@ from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, load_stage_config
 
 METRICS_HELP = (
     "Comma-separated metrics: risk (integrated DRF x dynamic cost), podar, ttc (s), thw (s), "
-    "drac (m/s^2), pet (predicted PET, s)."
+    "drac (2D DRAC, m/s^2), pet (predicted PET, s)."
 )
 CONFIG_HELP = "TOML file overriding RiskLabelConfig defaults (sections drf, cost, grid, podar, ssm)."
 SET_HELP = "Override one config value, e.g. --set grid.step=0.2 --set podar.horizon_s=3 (repeatable)."
@@ -222,8 +222,9 @@ LABEL_HELP = (
     "One output row per (recording, track_id, frame_id), where recording is "
     '"<scenario folder>/<file stem>", e.g. DR_USA_Roundabout_FT/vehicle_tracks_003 '
     '(case files: ".../case_<id>"). Rows are sorted by recording, track_id, frame_id, whatever --workers.\n\n'
-    "Columns: risk (integrated DRF x dynamic cost, >= 0), podar (>= 0), ttc, thw and pet in seconds "
-    "with inf for none, drac in m/s^2 (0 when nothing closes in).\n\n"
+    "Columns: risk (integrated DRF x dynamic cost, >= 0), podar (negative when every other agent moves "
+    "away), ttc, thw and pet in seconds with inf for none, drac in m/s^2 (2D DRAC, 0 off a collision "
+    "course).\n\n"
     "Malformed rows stop the run with the file, line and column (exit code 2) unless --skip-bad-rows."
 )
 HIST_HELP = (

@@ -56,7 +56,7 @@ _DEFAULT_SPECS: dict[str, tuple[str, str, str | None, str, bool, str]] = {
     "podar": ("podar", "podar", "podar", "1", False, "PODAR, max over objects"),
     "ttc": ("ssm", "ttc", "ssm", "s", False, "2D box time to collision, min over others (inf: none)"),
     "thw": ("ssm", "thw", "ssm", "s", False, "time headway to the nearest leader (inf: none)"),
-    "drac": ("ssm", "drac", "ssm", "m/s^2", False, "deceleration rate to avoid a crash, max over others"),
+    "drac": ("ssm", "drac", "ssm", "m/s^2", False, "2D deceleration rate to avoid a crash, max over others"),
     "pet": ("ssm", "pet_predicted", "ssm", "s", False, "predicted post-encroachment time, min (inf: none)"),
 }
 

@@ -17,12 +17,13 @@ Definitions (exact, no time stepping):
   the ego's front bumper; a box already reaching past the front bumper has gap 0).
   THW_i = gap of the nearest leader / |v_i|; inf with no leader or when |v_i| < stopped_speed.
   `thw_pairwise[i, j]` is gap_ij / |v_i| for leaders j of ego i (not symmetric).
-- DRAC_ij = closing^2 / (2 gap) when closing > 0, else 0. gap = box-box distance; closing =
-  -d(gap)/dt under the current velocities = n . (v_i - v_j) with n the unit vector of the shortest
-  segment from box i to box j (for disjoint convex sets that vector is unique, and this is the
-  exact derivative of the distance of two translating boxes). Boxes that already overlap have
-  gap 0: DRAC = inf if their centres are closing (n taken along the centre line), else 0.
-  Symmetric. `drac` = max over others.
+- DRAC_ij (2D, after Jiao's two-dimensional SSMs) = |dv|^2 / (2 DTC) for a pair on a collision
+  course, else 0. dv = v_i - v_j; DTC = the distance the boxes travel relative to each other, along
+  dv, until they first touch (= |dv| * first contact time under constant velocities, no horizon),
+  which is the least over both directions of the corner-to-edge distances along dv (the contact
+  of two translating convex polygons is always a vertex of one on an edge of the other).
+  Boxes that already overlap (DTC = 0): inf if their centres are closing, else 0 (the standard
+  leaves overlap undefined; Jiao's code flags it -1). Symmetric. `drac` = max over others.
 - PET_ij (predicted): each box swept along its velocity over [0, pet_horizon_s] covers a convex
   region; the conflict area is the intersection of the two regions. Box i occupies it during
   [in_i, out_i] = the times in the horizon at which box i meets box j's swept region (box i is
@@ -41,10 +42,9 @@ import numpy as np
 
 from risk_labels.config import SSMConfig
 from risk_labels.geometry import (
-    _closest_cs,
     _contact_interval_cs,
+    _overlap_cs,
     box_corners_loop,
-    point_segment_distance_loop,
     same_group_pairs,
     swept_contact_interval,
 )
@@ -162,13 +162,17 @@ def _thw_kernel(b: _Boxes, ego: np.ndarray, other: np.ndarray, cfg: SSMConfig) -
 
 def _drac_kernel(b: _Boxes, i: np.ndarray, j: np.ndarray, cfg: SSMConfig) -> np.ndarray:
     dx, dy = b.x[j] - b.x[i], b.y[j] - b.y[i]
-    d, nx, ny = _closest_cs(dx, dy, b.c[i], b.s[i], b.hl[i], b.hw[i], b.c[j], b.s[j], b.hl[j], b.hw[j])
-    rvx, rvy = b.vx[i] - b.vx[j], b.vy[i] - b.vy[j]
-    overlap = d <= 0.0
-    closing = np.where(overlap, dx * rvx + dy * rvy, nx * rvx + ny * rvy)  # centre line when overlapping
+    wx, wy = b.vx[j] - b.vx[i], b.vy[j] - b.vy[i]  # j relative to i (= -dv)
+    enter, leave = _contact_interval_cs(dx, dy, wx, wy, b.c[i], b.s[i], b.hl[i], b.hw[i],
+                                        b.c[j], b.s[j], b.hl[j], b.hw[j])
+    speed2 = wx * wx + wy * wy
+    course = (enter > 0.0) & (enter <= leave) & np.isfinite(enter)  # first contact ahead
+    overlap = _overlap_cs(dx, dy, b.c[i], b.s[i], b.hl[i], b.hw[i], b.c[j], b.s[j], b.hl[j], b.hw[j])
     with np.errstate(divide="ignore", invalid="ignore"):
-        value = np.where(overlap, np.inf, closing * closing / (2.0 * d))
-    return np.where(closing > 0.0, value, 0.0)
+        dtc = enter * np.sqrt(speed2)
+        value = np.where(course & ~overlap, speed2 / (2.0 * dtc), 0.0)
+    closing = -(dx * wx + dy * wy) > 0.0  # centres approaching
+    return np.where(overlap, np.where(closing, np.inf, 0.0), value)
 
 
 def _pet_kernel(b: _Boxes, i: np.ndarray, j: np.ndarray, cfg: SSMConfig) -> np.ndarray:
@@ -216,12 +220,12 @@ def thw(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
 
 
 def drac_pairwise(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
-    """(N, N) deceleration rate to avoid the crash, m/s^2 (0 when not closing, diagonal, across groups)."""
+    """(N, N) 2D DRAC, m/s^2 (0 off a collision course, on the diagonal and across groups)."""
     return _pairwise(states, cfg, _drac_kernel, 0.0, symmetric=True)
 
 
 def drac(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
-    """(N,) greatest DRAC over the other agents of the same group, m/s^2; 0 if none closes."""
+    """(N,) greatest 2D DRAC over the other agents of the group, m/s^2; 0 if none is on a collision course."""
     return _aggregate(states, cfg, _drac_kernel, 0.0, np.maximum, symmetric=True)
 
 
@@ -344,38 +348,46 @@ def thw_reference(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
     return out
 
 
-def _closest_vector_loop(pa, pb) -> tuple[float, float, float]:
-    """(distance, gx, gy): shortest segment from polygon a to disjoint polygon b, vertex by edge."""
-    best = (math.inf, 0.0, 0.0)
-    for p_poly, q_poly, sign in ((pa, pb, 1.0), (pb, pa, -1.0)):
-        for p in p_poly:
-            for k in range(len(q_poly)):
-                a, b = q_poly[k], q_poly[(k + 1) % len(q_poly)]
-                d = point_segment_distance_loop(p, a, b)
-                if d < best[0]:
-                    ex, ey = b[0] - a[0], b[1] - a[1]
-                    t = min(1.0, max(0.0, ((p[0] - a[0]) * ex + (p[1] - a[1]) * ey) / (ex * ex + ey * ey)))
-                    qx, qy = a[0] + t * ex, a[1] + t * ey
-                    best = (d, sign * (qx - p[0]), sign * (qy - p[1]))
+def _ray_hit_loop(p, r, a, b) -> float:
+    """Least s >= 0 with p + s r on segment ab (inf if none; parallel rays never count)."""
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    den = r[0] * ey - r[1] * ex
+    if den == 0.0:
+        return math.inf
+    qx, qy = a[0] - p[0], a[1] - p[1]
+    s = (qx * ey - qy * ex) / den
+    u = (qx * r[1] - qy * r[0]) / den
+    return s if s >= 0.0 and 0.0 <= u <= 1.0 else math.inf
+
+
+def _dtc_loop(pa, pb, r) -> float:
+    """Distance to collision along r (velocity of polygon a relative to b): each corner of a cast
+    along r onto b's edges, and each corner of b cast along -r onto a's edges; the least travel."""
+    speed = math.hypot(r[0], r[1])
+    best = math.inf
+    for corners, edges, d in ((pa, pb, r), (pb, pa, (-r[0], -r[1]))):
+        for p in corners:
+            for k in range(len(edges)):
+                best = min(best, _ray_hit_loop(p, d, edges[k], edges[(k + 1) % len(edges)]) * speed)
     return best
 
 
 def drac_reference(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
-    """Loop oracle of `drac`: closest points by vertex-edge search, overlap by separating axes."""
+    """Loop oracle of `drac`: DTC by casting every corner along the relative velocity onto the
+    other box's edges (Jiao's construction), overlap by separating axes."""
     from risk_labels.geometry import convex_polygons_overlap_loop
 
     out = np.zeros(states.n)
     for i in range(states.n):
         for j in _others(states, i):
             a, b = _corners_of(states, i), _corners_of(states, j)
-            rvx, rvy = states.vx[i] - states.vx[j], states.vy[i] - states.vy[j]
+            r = (float(states.vx[i] - states.vx[j]), float(states.vy[i] - states.vy[j]))
             if convex_polygons_overlap_loop(a, b):
-                closing = (states.x[j] - states.x[i]) * rvx + (states.y[j] - states.y[i]) * rvy
+                closing = (states.x[j] - states.x[i]) * r[0] + (states.y[j] - states.y[i]) * r[1]
                 value = math.inf if closing > 0 else 0.0
             else:
-                d, gx, gy = _closest_vector_loop(a, b)
-                closing = (gx * rvx + gy * rvy) / d
-                value = closing * closing / (2 * d) if closing > 0 else 0.0
+                dtc = _dtc_loop(a, b, r)
+                value = (r[0] ** 2 + r[1] ** 2) / (2.0 * dtc) if math.isfinite(dtc) else 0.0
             out[i] = max(out[i], value)
     return out
 

@@ -107,20 +107,55 @@ def test_thw_hand_cases():
     assert ssm.thw(cars((0, 0, math.pi / 2, 10), (0, 20, math.pi / 2, 8)), CFG)[0] == pytest.approx(1.55)
 
 
-def test_drac_hand_cases_use_the_half():
-    # follower 10 m/s, leader 5 m/s, gap 15.5 m: 5^2 / (2 * 15.5)
+def moving(*agents, group=None):
+    """4.5 x 1.8 m cars from (x, y, heading, vx, vy): velocity need not follow the heading."""
+    a = np.array(agents, dtype=np.float64)
+    n = len(agents)
+    return AgentStates(x=a[:, 0], y=a[:, 1], vx=a[:, 3], vy=a[:, 4], psi=a[:, 2], length=np.full(n, 4.5),
+                       width=np.full(n, 1.8), agent_type=np.array(["car"] * n),
+                       group=None if group is None else np.asarray(group))
+
+
+def test_drac_golden_values_from_the_definition():
+    """|dv|^2 / (2 DTC), DTC measured by hand along the relative velocity (4.5 x 1.8 m cars)."""
+    # rear-end: follower 10 m/s, leader 5 m/s, bumper gap 20 - 4.5 = 15.5 m: 5^2 / (2 * 15.5)
     assert ssm.drac(cars((0, 0, 0, 10), (20, 0, 0, 5)), CFG) == pytest.approx([25 / 31, 25 / 31])
-    # head-on: 20^2 / (2 * 25.5)
+    # head-on at 10 m/s each, gap 25.5 m: 20^2 / (2 * 25.5)
     assert ssm.drac(cars((0, 0, 0, 10), (30, 0, math.pi, 10)), CFG)[0] == pytest.approx(400 / 51)
-    # opening gap: 0; overlapping and closing: inf
+    # oblique: ego at rest, other (heading 0) at (10, 6) sliding at (-4, -3) m/s, |dv| = 5.
+    # Its rear-left corner (7.75, 5.1) meets the ego's top edge y = 0.9 after s = (5.1 - 0.9) / 3
+    # = 1.4 s, at x = 7.75 - 4 * 1.4 = 2.15 <= 2.25 (on the edge): DTC = 5 * 1.4 = 7 m.
+    assert ssm.drac(moving((0, 0, 0, 0, 0), (10, 6, 0, -4, -3)), CFG) == pytest.approx([25 / 14] * 2)
+    # 0.5 m higher: the corner (7.75, 5.6) meets y = 0.9 at s = 4.7 / 3 s, x = 1.483 (on the
+    # edge; the x = 2.25 side is passed earlier but above the ego): DTC = 5 * 4.7 / 3 m
+    higher = moving((0, 0, 0, 0, 0), (10, 6.5, 0, -4, -3))
+    assert ssm.drac(higher, CFG)[0] == pytest.approx(25 / (2 * 5 * 4.7 / 3))
+    # a stopped car beside a crossing ego's path: closing along the shortest segment, but the
+    # ego's strip x in [-0.9, 0.9] never reaches x = 17.75, so no collision course: 0
+    assert ssm.drac(cars((0, -20, math.pi / 2, 10), (20, 0, math.pi, 0)), CFG).tolist() == [0.0, 0.0]
+    # opening gap and parallel lanes at one speed: 0; overlapping with closing centres: inf
     assert ssm.drac(cars((0, 0, 0, 5), (20, 0, 0, 10)), CFG).tolist() == [0.0, 0.0]
+    assert ssm.drac(cars((0, 0, 0, 10), (0, 3.5, 0, 10)), CFG).tolist() == [0.0, 0.0]
     assert ssm.drac(cars((0, 0, 0, 5), (3, 0, 0, 0)), CFG).tolist() == [math.inf] * 2
-    # crossing at right angles: closing speed along the shortest segment only
-    got = ssm.drac(cars((0, -20, math.pi / 2, 10), (20, 0, math.pi, 0)), CFG)[0]
-    corner_gap = math.hypot(20 - 2.25 - 0.9, 20 - 2.25 - 0.9)  # ego front-right corner to other rear-left
-    n = np.array([20 - 2.25 - 0.9, 20 - 2.25 - 0.9]) / corner_gap
-    closing = float(n @ np.array([0.0, 10.0]))
-    assert got == pytest.approx(closing**2 / (2 * corner_gap))
+    # no horizon: a far collision course still counts (155.5 m gap at 10 m/s)
+    assert ssm.drac(cars((0, 0, 0, 10), (160, 0, 0, 0)), CFG)[0] == pytest.approx(100 / 311)
+
+
+def test_drac_is_relative_speed_over_twice_the_contact_time():
+    """On a collision course DTC = |dv| * TTC, so DRAC = |dv| / (2 TTC) (TTC from ssm.ttc)."""
+    rng = np.random.default_rng(14)
+    cfg = SSMConfig(ttc_horizon_s=1e9)
+    hits = 0
+    for _ in range(6):
+        s = random_scene(rng, n=20, groups=2)
+        ttc, drac = ssm.ttc_pairwise(s, cfg), ssm.drac_pairwise(s, cfg)
+        dv = np.hypot(s.vx[:, None] - s.vx[None, :], s.vy[:, None] - s.vy[None, :])
+        ahead = np.isfinite(ttc) & (ttc > 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.testing.assert_allclose(drac[ahead], dv[ahead] / (2 * ttc[ahead]), rtol=1e-9)
+        assert (drac[np.isinf(ttc)] == 0).all()
+        hits += int(ahead.sum())
+    assert hits > 20
 
 
 def test_pet_hand_cases():
@@ -190,3 +225,35 @@ def test_chunking_does_not_change_results():
     tiny = SSMConfig(chunk_pairs=7)
     for fn in (ssm.ttc, ssm.thw, ssm.drac, ssm.pet_predicted):
         assert_same(fn(s, tiny), fn(s, CFG), rtol=0)
+
+
+def _ttc_by_ray_casting(states: AgentStates, horizon: float) -> np.ndarray:
+    """(N, N) TTC from an independent construction: DTC by corner rays (ssm._dtc_loop) / |dv|."""
+    from risk_labels.geometry import convex_polygons_overlap_loop
+
+    out = np.full((states.n, states.n), np.inf)
+    for i in range(states.n):
+        for j in ssm._others(states, i):
+            a, b = ssm._corners_of(states, i), ssm._corners_of(states, j)
+            if convex_polygons_overlap_loop(a, b):
+                out[i, j] = 0.0
+                continue
+            r = (float(states.vx[i] - states.vx[j]), float(states.vy[i] - states.vy[j]))
+            speed = math.hypot(*r)
+            t = ssm._dtc_loop(a, b, r) / speed if speed > 0 else math.inf
+            out[i, j] = t if t <= horizon else math.inf
+    return out
+
+
+def test_ttc_agrees_with_ray_casting_up_to_5_s(real_frames):
+    """Box TTC (separating-axis contact intervals) equals DTC / |dv| from corner ray casting,
+    pair by pair, on random scenes and real frames, with a 5 s horizon."""
+    cfg = SSMConfig(ttc_horizon_s=5.0)
+    rng = np.random.default_rng(15)
+    finite = 0
+    for s in [random_scene(rng, n=20, groups=2) for _ in range(4)] + [real_frames]:
+        fast = ssm.ttc_pairwise(s, cfg)
+        oracle = _ttc_by_ray_casting(s, 5.0)
+        assert_same(fast, oracle, rtol=1e-9)
+        finite += int(np.isfinite(fast).sum())
+    assert finite > 20
