@@ -1,24 +1,29 @@
-"""PODAR (Chen et al., Tsinghua), reimplemented from the description in DESIGN.md section 3.
+"""PODAR (Chen et al., Tsinghua), reimplemented to follow the official PODAR_v0.0.2 code step
+for step, its "moving away" branch included (DESIGN.md section 3).
 
 For an ego e and an object o of the same group (frame):
 
-1. Both are predicted with constant acceleration `accel` and yaw rate `yaw_rate` (0 when not
-   given) over `horizon_s` at `step_s` (41 states including t = 0). Per step:
-   x += ds cos(phi), y += ds sin(phi) with ds = v dt + a dt^2 / 2 (the exact distance
-   v^2 / (2|a|) to the stop when the speed would go negative within the step), v = max(v + a dt, 0),
-   phi += yaw_rate dt only on steps during which the agent moved (heading frozen once stopped).
+1. Both are predicted with constant acceleration `a` and yaw rate `w` (0 when not given) at the
+   K = 41 times t_k = linspace(0, horizon_s, K), by the official recurrence:
+   v_k = max(v + a t_k, 0); phi_k = phi + w t_k, except that every step with v_k = 0 gets
+   phi_{k0 - 1}, k0 = the first such step (heading frozen once stopped; for an agent already
+   stopped at t = 0, k0 = 0 and the official index -1 picks the last step's phi + w t_K, a quirk
+   kept on purpose); x_{k+1} = x_k + (v_k dt + a dt^2 / 2) cos(phi_k), likewise y with sin (so
+   after stopping under a < 0 an agent creeps back by |a| dt^2 / 2 per step, as officially).
+   With INTERACTION's a = w = 0 all of this is plain constant velocity.
 2. At each step k: d_k = distance between the predicted oriented boxes (0 when they overlap);
    dv_k = max over the ego's front and rear bumper centres (centre +- length/2 along its
    heading) of (v_o - v_e) . u, u = unit vector from the object's rear bumper centre to that
    ego bumper centre (norm + 1e-5); |v|_k = v_e + v_o (speeds); v'_k = 0.7 dv_k + 0.3 |v|_k;
    damage_k = 0.05 (m_e s_e + m_o s_o) v'_k |v'_k| (tonnes, sensitivity by type);
-   risk_k = damage_k exp(-1.94 d_k) exp(-1.04 t_k).
-3. Pair risk = max_k risk_k when some risk_k >= 0, else max_k damage_k (2 - exp(-1.94 d_k)
-   exp(-1.04 t_k)) * 0.1. Since the exponential factors are positive, "some risk_k >= 0" is
-   tested as "some damage_k >= 0" (identical in exact arithmetic, and immune to the underflow
-   of exp at distances beyond ~360 m, which would turn a negative risk into -0.0).
-4. Agent risk = max over the objects of its group (0 with none). It can be negative: an agent
-   whose every object is moving away from it gets the (negative) second branch.
+   risk_k = damage_k (exp(-1.94 d_k) exp(-1.04 t_k)).
+3. Pair risk: max_k risk_k if some computed risk_k >= 0; otherwise ("the object is moving far
+   away") max_k damage_k (2 - exp(-1.94 d_k) exp(-1.04 t_k)) 0.1, which is < 0. As officially,
+   the test is on the floating-point products: beyond ~380 m a negative damage times an
+   underflowed exponential is -0.0, which passes ">= 0", so such a pair scores 0 (reported as
+   +0.0), not the negative branch.
+4. Agent risk = max over the objects of its group (0 with none); negative when every object
+   takes the moving-away branch.
 
 With these readings the three reference values of the official code are reproduced (tests).
 
@@ -26,7 +31,8 @@ With these readings the three reference values of the official code are reproduc
 circumscribed / inscribed radii) it bounds each pair's risk, and skips a pair whose upper bound
 is below a lower bound of the ego's maximum (see `_chunk_podar`), so the result is the same
 maximum as evaluating every pair; there is no distance cut-off.
-`podar_reference` is a plain loop over ego, object and step, the oracle of the tests.
+`podar_reference` (risk_labels/reference.py) is a plain loop over ego, object and step, the
+oracle of the tests.
 """
 
 from __future__ import annotations
@@ -48,6 +54,7 @@ BUMPER_NORM_EPS = 1e-5  # m, added to the bumper-to-bumper norm (as in the offic
 NEGATIVE_BRANCH_SCALE = 0.1  # factor of the all-negative branch
 NEGATIVE_BRANCH_OFFSET = 2.0  # damage * (2 - exp(...)) in the all-negative branch
 CULL_SLACK = 1e-9  # relative slack on the culling bounds (rounding of the bounds themselves)
+UNDERFLOW_MARGIN = 1e-290  # |damage * closeness| below this may round to -0.0 at the exact closeness
 
 
 def num_steps(cfg: PodarConfig) -> int:
@@ -71,39 +78,31 @@ def _optional(a, n: int) -> np.ndarray:
     return np.zeros(n) if a is None else np.asarray(a, dtype=np.float64)
 
 
-def _step_motion(v, a, dt):
-    """(distance travelled, speed at the end) of one step under constant acceleration, stopping at 0."""
-    v_end = v + a * dt
-    stops = v_end < 0.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ds = np.where(stops, v * v / (2.0 * np.abs(a)), v * dt + 0.5 * a * dt * dt)
-    return ds, np.where(stops, 0.0, v_end)
+def step_times(cfg: PodarConfig) -> np.ndarray:
+    """(K,) prediction times t_k, s (the official linspace(0, 4, 41))."""
+    return np.linspace(0.0, cfg.horizon_s, num_steps(cfg))
 
 
 def predict_motion(states: AgentStates, cfg: PodarConfig) -> tuple[np.ndarray, ...]:
-    """Predicted (x, y, speed, heading), each (N, K), under constant acceleration and yaw rate."""
-    n, k_steps, dt = states.n, num_steps(cfg), cfg.step_s
-    a = _optional(states.accel, n)
-    w = _optional(states.yaw_rate, n)
-    x = np.empty((n, k_steps))
-    y = np.empty((n, k_steps))
-    v = np.empty((n, k_steps))
-    phi = np.empty((n, k_steps))
-    x[:, 0], y[:, 0] = states.x, states.y
-    v[:, 0], phi[:, 0] = np.hypot(states.vx, states.vy), states.psi
-    if not a.any() and not w.any():
-        # constant velocity (the INTERACTION default): the same states in closed form
-        travel = (v[:, :1] * dt) * np.arange(k_steps)
-        x[:] = x[:, :1] + travel * np.cos(phi[:, :1])
-        y[:] = y[:, :1] + travel * np.sin(phi[:, :1])
-        v[:] = v[:, :1]
-        phi[:] = phi[:, :1]
-        return x, y, v, phi
-    for k in range(k_steps - 1):
-        ds, v[:, k + 1] = _step_motion(v[:, k], a, dt)
-        x[:, k + 1] = x[:, k] + ds * np.cos(phi[:, k])
-        y[:, k + 1] = y[:, k] + ds * np.sin(phi[:, k])
-        phi[:, k + 1] = np.where(ds > 0.0, phi[:, k] + w * dt, phi[:, k])
+    """Predicted (x, y, speed, heading), each (N, K), by the official recurrence (module docstring)."""
+    n, dt = states.n, cfg.step_s
+    t = step_times(cfg)[None, :]
+    a = _optional(states.accel, n)[:, None]
+    w = _optional(states.yaw_rate, n)[:, None]
+    v = np.maximum(np.hypot(states.vx, states.vy)[:, None] + a * t, 0.0)
+    phi = np.asarray(states.psi, dtype=np.float64)[:, None] + w * t
+    stopped = v == 0.0
+    rows = np.flatnonzero(stopped.any(axis=1))
+    if rows.size:
+        k0 = stopped[rows].argmax(axis=1)
+        frozen = phi[rows, k0 - 1]  # k0 = 0 -> index -1, the last step, as in the official code
+        phi[rows] = np.where(stopped[rows], frozen[:, None], phi[rows])
+    ds = v[:, :-1] * dt + 0.5 * a * dt ** 2
+    # running sums from the start point in the official order: x_{k+1} = x_k + step_k
+    x0 = np.asarray(states.x, dtype=np.float64)[:, None]
+    y0 = np.asarray(states.y, dtype=np.float64)[:, None]
+    x = np.cumsum(np.concatenate([x0, ds * np.cos(phi[:, :-1])], axis=1), axis=1)
+    y = np.cumsum(np.concatenate([y0, ds * np.sin(phi[:, :-1])], axis=1), axis=1)
     return x, y, v, phi
 
 
@@ -117,8 +116,7 @@ class _Chunk:
         self.hw = 0.5 * np.asarray(states.width, dtype=np.float64)
         self.weight = (_per_type(states.agent_type, cfg.masses_t, "masses_t")
                        * _per_type(states.agent_type, cfg.sensitivity, "sensitivity"))
-        k = num_steps(cfg)
-        self.time_factor = np.exp(-cfg.time_decay * (np.arange(k) * cfg.step_s))
+        self.time_factor = np.exp(-cfg.time_decay * step_times(cfg))
 
 
 def _damage(ch: _Chunk, e: np.ndarray, o: np.ndarray, cfg: PodarConfig) -> np.ndarray:
@@ -139,21 +137,28 @@ def _damage(ch: _Chunk, e: np.ndarray, o: np.ndarray, cfg: PodarConfig) -> np.nd
 
 
 def _pair_value(damage: np.ndarray, closeness: np.ndarray) -> np.ndarray:
-    """Pair risk from (P, K) damage and closeness = exp(-a d) exp(-b t)."""
-    positive = (damage >= 0.0).any(axis=1)
-    first = (damage * closeness).max(axis=1)
-    second = NEGATIVE_BRANCH_SCALE * (damage * (NEGATIVE_BRANCH_OFFSET - closeness)).max(axis=1)
-    return np.where(positive, first, second)
+    """Pair risk from (P, K) damage and closeness = exp(-a d) exp(-b t), with the official branch test."""
+    risk = damage * closeness
+    first = risk.max(axis=1)
+    second = (damage * (NEGATIVE_BRANCH_OFFSET - closeness) * NEGATIVE_BRANCH_SCALE).max(axis=1)
+    return np.where((risk >= 0.0).any(axis=1), first, second) + 0.0  # + 0.0 turns -0.0 into 0.0
 
 
 def _pair_bounds(damage: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of `_pair_value` when closeness is only known to lie in [lo, hi]."""
+    """Lower and upper bounds of `_pair_value` when closeness is only known to lie in [lo, hi].
+
+    A damage_k >= 0 makes the first branch certain. With every damage_k < 0 it is the second
+    branch unless a product underflows to -0.0 (then the value is 0); that is ruled out only
+    while every damage_k * lo_k stays clear of the underflow, otherwise the bounds take both in.
+    """
     positive = (damage >= 0.0).any(axis=1)
     a, b = damage * lo, damage * hi
     first_lo, first_hi = np.minimum(a, b).max(axis=1), np.maximum(a, b).max(axis=1)
-    a = NEGATIVE_BRANCH_SCALE * damage * (NEGATIVE_BRANCH_OFFSET - lo)
-    b = NEGATIVE_BRANCH_SCALE * damage * (NEGATIVE_BRANCH_OFFSET - hi)
+    a = damage * (NEGATIVE_BRANCH_OFFSET - lo) * NEGATIVE_BRANCH_SCALE
+    b = damage * (NEGATIVE_BRANCH_OFFSET - hi) * NEGATIVE_BRANCH_SCALE
     second_lo, second_hi = np.minimum(a, b).max(axis=1), np.maximum(a, b).max(axis=1)
+    may_underflow = ~positive & (damage * lo > -UNDERFLOW_MARGIN).any(axis=1)
+    second_hi = np.where(may_underflow, 0.0, second_hi)
     return np.where(positive, first_lo, second_lo), np.where(positive, first_hi, second_hi)
 
 
@@ -260,7 +265,7 @@ def _chunk_podar(sub: AgentStates, cfg: PodarConfig) -> np.ndarray:
             values = _exact_values(ch, ek[keep], ok[keep], cfg, damage[keep])
             result = np.maximum(result, _segment_max(ek[keep], values, sub.n))
     result[np.isneginf(result)] = 0.0  # agents alone in their group
-    return result
+    return result + 0.0
 
 
 def podar(states: AgentStates, cfg: PodarConfig) -> np.ndarray:
@@ -295,20 +300,28 @@ def podar_pairwise(states: AgentStates, cfg: PodarConfig) -> np.ndarray:
 # ------------------------------------------------------------------------------------------
 
 
+def _times_reference(cfg: PodarConfig) -> list[float]:
+    """t_k as linspace computes them: k * (horizon / (K - 1)), the last one exactly the horizon."""
+    k_steps = num_steps(cfg)
+    step = cfg.horizon_s / (k_steps - 1)
+    return [k * step for k in range(k_steps - 1)] + [cfg.horizon_s]
+
+
 def _predict_reference(x, y, v, phi, a, w, cfg: PodarConfig):
-    states = [(x, y, v, phi)]
-    for _ in range(num_steps(cfg) - 1):
-        dt = cfg.step_s
-        if v + a * dt < 0.0:
-            ds, v_next = v * v / (2.0 * abs(a)), 0.0
-        else:
-            ds, v_next = v * dt + 0.5 * a * dt * dt, v + a * dt
-        x, y = x + ds * math.cos(phi), y + ds * math.sin(phi)
-        if ds > 0.0:
-            phi = phi + w * dt
-        v = v_next
-        states.append((x, y, v, phi))
-    return states
+    """[(x, y, v, phi)] at every step: the official recurrence written out scalar by scalar."""
+    k_steps, dt = num_steps(cfg), cfg.step_s
+    times = _times_reference(cfg)
+    speeds = [max(v + a * t, 0.0) for t in times]
+    headings = [phi + w * t for t in times]
+    if 0.0 in speeds:
+        frozen = headings[speeds.index(0.0) - 1]  # first stop at k = 0 wraps to the last step
+        headings = [frozen if s == 0.0 else h for s, h in zip(speeds, headings, strict=True)]
+    out = [(x, y, speeds[0], headings[0])]
+    for k in range(k_steps - 1):
+        step = speeds[k] * dt + 0.5 * a * dt ** 2
+        x, y = x + step * math.cos(headings[k]), y + step * math.sin(headings[k])
+        out.append((x, y, speeds[k + 1], headings[k + 1]))
+    return out
 
 
 def podar_reference(states: AgentStates, cfg: PodarConfig) -> np.ndarray:
@@ -320,6 +333,7 @@ def podar_reference(states: AgentStates, cfg: PodarConfig) -> np.ndarray:
     paths = [_predict_reference(float(states.x[i]), float(states.y[i]),
                                 math.hypot(states.vx[i], states.vy[i]), float(states.psi[i]),
                                 float(acc[i]), float(yaw[i]), cfg) for i in range(n)]
+    times = _times_reference(cfg)
     out = np.zeros(n)
     for e in range(n):
         best = None
@@ -344,13 +358,14 @@ def podar_reference(states: AgentStates, cfg: PodarConfig) -> np.ndarray:
                     dvs.append((rel[0] * ux + rel[1] * uy) / norm)
                 vp = cfg.dv_weight * max(dvs) + cfg.speed_weight * (ve + vo)
                 damages.append(cfg.damage_gain * (weight[e] + weight[o]) * vp * abs(vp))
-                t = k * cfg.step_s
+                t = times[k]
                 closeness.append(math.exp(-cfg.distance_decay * d) * math.exp(-cfg.time_decay * t))
-            if any(dm >= 0.0 for dm in damages):
-                value = max(dm * c for dm, c in zip(damages, closeness, strict=True))
-            else:
-                value = NEGATIVE_BRANCH_SCALE * max(dm * (NEGATIVE_BRANCH_OFFSET - c)
-                                                    for dm, c in zip(damages, closeness, strict=True))
+            risks = [dm * c for dm, c in zip(damages, closeness, strict=True)]
+            if any(r >= 0.0 for r in risks):  # the official test, on the product (-0.0 counts)
+                value = max(risks)
+            else:  # every step moving away
+                value = max(dm * (NEGATIVE_BRANCH_OFFSET - c) * NEGATIVE_BRANCH_SCALE
+                            for dm, c in zip(damages, closeness, strict=True))
             best = value if best is None else max(best, value)
-        out[e] = 0.0 if best is None else best
+        out[e] = 0.0 if best is None else best + 0.0
     return out
