@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from risk_labels import podar as podar_mod
-from risk_labels import ssm
+from risk_labels import reference, ssm
 from risk_labels.config import RiskLabelConfig
 from risk_labels.pipeline import frame_batches
 from risk_labels.recordings import load_recording, states_at_frames
@@ -59,11 +59,11 @@ def main() -> None:
     print(f"{rec.name}: {n_total} agent-frames, {rec.num_frames} frames, "
           f"agents per frame mean {sizes.mean():.1f} max {sizes.max()}")
     kernels = {
-        "ttc": (ssm.ttc, ssm.ttc_reference, cfg.ssm),
-        "thw": (ssm.thw, ssm.thw_reference, cfg.ssm),
-        "drac": (ssm.drac, ssm.drac_reference, cfg.ssm),
-        "pet": (ssm.pet_predicted, ssm.pet_reference, cfg.ssm),
-        "podar": (podar_mod.podar, podar_mod.podar_reference, cfg.podar),
+        "ttc": (ssm.ttc, reference.ttc_reference, cfg.ssm),
+        "thw": (ssm.thw, reference.thw_reference, cfg.ssm),
+        "drac": (ssm.drac, reference.drac_reference, cfg.ssm),
+        "pet": (ssm.pet_predicted, reference.pet_reference, cfg.ssm),
+        "podar": (podar_mod.podar, reference.podar_reference, cfg.podar),
     }
     # a slice of busy frames for the reference comparison
     busy = np.argsort(-sizes, kind="stable")[: args.reference_frames]

@@ -43,19 +43,14 @@ def reference_pairs():
     """(name, fast, reference) kernels that have a reference loop, taking (states, cfg)."""
     pairs = []
     try:
-        from risk_labels import integrated
-
-        pairs.append(("risk", integrated.integrated_risk, integrated.integrated_risk_reference))
+        from risk_labels import integrated, podar, reference
     except ImportError as exc:
-        print(f"risk reference not available: {exc}")
-    try:
-        from risk_labels import podar
-
-        pairs.append(
-            ("podar", lambda s, c: podar.podar(s, c.podar), lambda s, c: podar.podar_reference(s, c.podar))
-        )
-    except ImportError as exc:
-        print(f"podar reference not available: {exc}")
+        print(f"references not available: {exc}")
+        return pairs
+    pairs.append(("risk", integrated.integrated_risk, reference.integrated_risk_reference))
+    pairs.append(
+        ("podar", lambda s, c: podar.podar(s, c.podar), lambda s, c: reference.podar_reference(s, c.podar))
+    )
     return pairs
 
 

@@ -10,14 +10,10 @@ pairs of a batch of frames. The exact results rest on two facts about convex pol
 - the distance between two disjoint convex polygons is attained at a vertex of one of them, so
   it is the least of the eight corner-to-other-box distances (each a clamp in the box's frame).
 
-Scalar loop versions (`*_loop`) beside the vectorised ones are the oracles of the tests and the
-geometry of `podar.podar_reference`.
+Their scalar loop oracles (`*_loop`) live in risk_labels/reference.py.
 """
 
 from __future__ import annotations
-
-import math
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -253,54 +249,3 @@ def same_group_pairs(group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     first = np.repeat(np.arange(n), count)
     offset = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
     return order[first].astype(np.int64), order[first + 1 + offset].astype(np.int64)
-
-
-# ------------------------------------------------------------------------------------------
-# Scalar loop oracles (obviously correct, slow)
-# ------------------------------------------------------------------------------------------
-
-Point = tuple[float, float]
-
-
-def box_corners_loop(x: float, y: float, psi: float, length: float, width: float) -> list[Point]:
-    """Corners of one box, same order as `box_corners`."""
-    c, s = math.cos(psi), math.sin(psi)
-    out = []
-    for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
-        u, v = a * length / 2, b * width / 2
-        out.append((x + u * c - v * s, y + u * s + v * c))
-    return out
-
-
-def point_segment_distance_loop(p: Point, a: Point, b: Point) -> float:
-    """Distance from point p to segment ab."""
-    ex, ey = b[0] - a[0], b[1] - a[1]
-    den = ex * ex + ey * ey
-    t = 0.0 if den == 0.0 else ((p[0] - a[0]) * ex + (p[1] - a[1]) * ey) / den
-    t = min(1.0, max(0.0, t))
-    return math.hypot(p[0] - a[0] - t * ex, p[1] - a[1] - t * ey)
-
-
-def convex_polygons_overlap_loop(pa: Sequence[Point], pb: Sequence[Point]) -> bool:
-    """Separating-axis test over all edge normals of two convex polygons (touching counts)."""
-    for poly in (pa, pb):
-        for i in range(len(poly)):
-            a, b = poly[i], poly[(i + 1) % len(poly)]
-            nx, ny = -(b[1] - a[1]), b[0] - a[0]
-            proj_a = [q[0] * nx + q[1] * ny for q in pa]
-            proj_b = [q[0] * nx + q[1] * ny for q in pb]
-            if max(proj_a) < min(proj_b) or max(proj_b) < min(proj_a):
-                return False
-    return True
-
-
-def convex_polygon_distance_loop(pa: Sequence[Point], pb: Sequence[Point]) -> float:
-    """Distance between two convex polygons: 0 if they overlap, else min vertex-to-edge distance."""
-    if convex_polygons_overlap_loop(pa, pb):
-        return 0.0
-    best = math.inf
-    for p_poly, q_poly in ((pa, pb), (pb, pa)):
-        for p in p_poly:
-            for i in range(len(q_poly)):
-                best = min(best, point_segment_distance_loop(p, q_poly[i], q_poly[(i + 1) % len(q_poly)]))
-    return best

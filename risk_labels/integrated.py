@@ -25,12 +25,9 @@ from risk_labels.cost import box_frame_distance, diffusion_weight, masses_of, ob
 from risk_labels.drf import (
     arc_coordinates,
     bumper_position,
-    drf_value,
-    ego_frame,
     field_reach,
     lateral_floor,
     lookahead,
-    path_coordinates,
     width_slopes,
 )
 from risk_labels.types import AgentStates
@@ -83,53 +80,6 @@ def lattice_nodes_x(k0, nx: int, gauss: bool, step: float) -> np.ndarray:
 def lattice_nodes_y(b0, ny: int, step: float) -> np.ndarray:
     """y nodes (cell midpoints) of cells b0 .. b0 + ny - 1."""
     return (np.asarray(b0)[..., None] + np.arange(ny) + 0.5) * step
-
-
-# ------------------------------------------------------------------------------------------------
-# Reference: per ego, per obstacle, straight from the formulas.
-# ------------------------------------------------------------------------------------------------
-
-
-def _reference_pair(states: AgentStates, i: int, j: int, kappa_i: float, cfg: RiskLabelConfig) -> float:
-    """I_ij = integral of DRF_i * w_j dA on the ego lattice, from world coordinates."""
-    h = cfg.grid.step
-    ego = (states.x[i], states.y[i], states.psi[i], states.length[i])
-    length, width = states.length[j], states.width[j]
-    x0, y0 = ego_frame(states.x[j], states.y[j], *ego)
-    reach = np.hypot(0.5 * length, 0.5 * width) + support_margin(cfg)
-    radius, lateral = field_reach(states.speed[i], kappa_i, cfg.drf)
-    dpsi = states.psi[j] - states.psi[i]
-    k0, nx, b0, ny = lattice_ranges(x0, y0, np.cos(dpsi), np.sin(dpsi), length, width, radius, lateral, cfg)
-    if nx <= 0 or ny <= 0:
-        return 0.0
-    gauss = bool(x0 - reach < 0.0)  # the support reaches the bumper line
-    xe, ye = np.meshgrid(lattice_nodes_x(int(k0), int(nx), gauss, h), lattice_nodes_y(int(b0), int(ny), h),
-                         indexing="ij")
-    bx, by = bumper_position(*ego)
-    ci, si = np.cos(states.psi[i]), np.sin(states.psi[i])
-    px, py = bx + ci * xe - si * ye, by + si * xe + ci * ye  # world points
-    cj, sj = np.cos(states.psi[j]), np.sin(states.psi[j])
-    du, dv = px - states.x[j], py - states.y[j]
-    w = diffusion_weight(box_frame_distance(cj * du + sj * dv, -sj * du + cj * dv, length, width), cfg.cost)
-    s, t = path_coordinates(px, py, *ego, kappa_i)
-    field = drf_value(s, t, states.speed[i], kappa_i, cfg.drf)
-    return float(np.sum(field * w) * h * h * (0.5 if gauss else 1.0))
-
-
-def integrated_risk_reference(states: AgentStates, cfg: RiskLabelConfig) -> np.ndarray:
-    """Plain double loop over egos and obstacles on the same lattice as `integrated_risk` (slow)."""
-    n = states.n
-    kappa = _curvature(states, cfg.drf.kappa_max)
-    _check_finite(states, kappa)
-    mass = masses_of(states.agent_type, cfg.cost)
-    out = np.zeros(n)
-    for i in range(n):
-        for j in range(n):
-            if i == j or states.group[i] != states.group[j]:
-                continue
-            c_ij = obstacle_cost(states.vx[i], states.vy[i], states.vx[j], states.vy[j], mass[j], cfg.cost)
-            out[i] += c_ij * _reference_pair(states, i, j, kappa[i], cfg)
-    return out
 
 
 # ------------------------------------------------------------------------------------------------
@@ -228,7 +178,7 @@ def integrated_risk(states: AgentStates, cfg: RiskLabelConfig) -> np.ndarray:
 
     Vectorised over egos, obstacles and lattice points; pairs are culled by reach and batched by
     lattice size in chunks of at most `cfg.grid.chunk_points` evaluations. Equals
-    `integrated_risk_reference` to rounding.
+    `risk_labels.reference.integrated_risk_reference` to rounding.
     """
     n = states.n
     out = np.zeros(n)

@@ -37,15 +37,11 @@ oracle of the tests.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from risk_labels.config import PodarConfig
 from risk_labels.geometry import (
     _distance_cs,
-    box_corners_loop,
-    convex_polygon_distance_loop,
     same_group_pairs,
 )
 from risk_labels.types import AgentStates
@@ -292,80 +288,4 @@ def podar_pairwise(states: AgentStates, cfg: PodarConfig) -> np.ndarray:
     for k in range(0, e.shape[0], step):
         ek, ok = e[k:k + step], o[k:k + step]
         out[ek, ok] = _exact_values(ch, ek, ok, cfg)
-    return out
-
-
-# ------------------------------------------------------------------------------------------
-# Reference: plain loops over ego, object and step
-# ------------------------------------------------------------------------------------------
-
-
-def _times_reference(cfg: PodarConfig) -> list[float]:
-    """t_k as linspace computes them: k * (horizon / (K - 1)), the last one exactly the horizon."""
-    k_steps = num_steps(cfg)
-    step = cfg.horizon_s / (k_steps - 1)
-    return [k * step for k in range(k_steps - 1)] + [cfg.horizon_s]
-
-
-def _predict_reference(x, y, v, phi, a, w, cfg: PodarConfig):
-    """[(x, y, v, phi)] at every step: the official recurrence written out scalar by scalar."""
-    k_steps, dt = num_steps(cfg), cfg.step_s
-    times = _times_reference(cfg)
-    speeds = [max(v + a * t, 0.0) for t in times]
-    headings = [phi + w * t for t in times]
-    if 0.0 in speeds:
-        frozen = headings[speeds.index(0.0) - 1]  # first stop at k = 0 wraps to the last step
-        headings = [frozen if s == 0.0 else h for s, h in zip(speeds, headings, strict=True)]
-    out = [(x, y, speeds[0], headings[0])]
-    for k in range(k_steps - 1):
-        step = speeds[k] * dt + 0.5 * a * dt ** 2
-        x, y = x + step * math.cos(headings[k]), y + step * math.sin(headings[k])
-        out.append((x, y, speeds[k + 1], headings[k + 1]))
-    return out
-
-
-def podar_reference(states: AgentStates, cfg: PodarConfig) -> np.ndarray:
-    """Loop oracle of `podar`, step by step as in the module docstring."""
-    n = states.n
-    acc, yaw = _optional(states.accel, n), _optional(states.yaw_rate, n)
-    weight = (_per_type(states.agent_type, cfg.masses_t, "masses_t")
-              * _per_type(states.agent_type, cfg.sensitivity, "sensitivity"))
-    paths = [_predict_reference(float(states.x[i]), float(states.y[i]),
-                                math.hypot(states.vx[i], states.vy[i]), float(states.psi[i]),
-                                float(acc[i]), float(yaw[i]), cfg) for i in range(n)]
-    times = _times_reference(cfg)
-    out = np.zeros(n)
-    for e in range(n):
-        best = None
-        for o in range(n):
-            if o == e or states.group[o] != states.group[e]:
-                continue
-            damages, closeness = [], []
-            for k in range(num_steps(cfg)):
-                xe, ye, ve, pe = paths[e][k]
-                xo, yo, vo, po = paths[o][k]
-                d = convex_polygon_distance_loop(
-                    box_corners_loop(xe, ye, pe, states.length[e], states.width[e]),
-                    box_corners_loop(xo, yo, po, states.length[o], states.width[o]))
-                rel = (vo * math.cos(po) - ve * math.cos(pe), vo * math.sin(po) - ve * math.sin(pe))
-                rear = (xo - states.length[o] / 2 * math.cos(po), yo - states.length[o] / 2 * math.sin(po))
-                dvs = []
-                for sign in (1.0, -1.0):
-                    bx = xe + sign * states.length[e] / 2 * math.cos(pe)
-                    by = ye + sign * states.length[e] / 2 * math.sin(pe)
-                    ux, uy = bx - rear[0], by - rear[1]
-                    norm = math.hypot(ux, uy) + BUMPER_NORM_EPS
-                    dvs.append((rel[0] * ux + rel[1] * uy) / norm)
-                vp = cfg.dv_weight * max(dvs) + cfg.speed_weight * (ve + vo)
-                damages.append(cfg.damage_gain * (weight[e] + weight[o]) * vp * abs(vp))
-                t = times[k]
-                closeness.append(math.exp(-cfg.distance_decay * d) * math.exp(-cfg.time_decay * t))
-            risks = [dm * c for dm, c in zip(damages, closeness, strict=True)]
-            if any(r >= 0.0 for r in risks):  # the official test, on the product (-0.0 counts)
-                value = max(risks)
-            else:  # every step moving away
-                value = max(dm * (NEGATIVE_BRANCH_OFFSET - c) * NEGATIVE_BRANCH_SCALE
-                            for dm, c in zip(damages, closeness, strict=True))
-            best = value if best is None else max(best, value)
-        out[e] = 0.0 if best is None else best + 0.0
     return out

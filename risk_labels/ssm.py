@@ -3,8 +3,8 @@
 Every agent is an oriented box (risk_labels/geometry.py) that keeps its current velocity
 (vx, vy) and heading. Agents only interact within the same `states.group` (frame). Per-agent
 functions return (N,) float64; `*_pairwise` return (N, N) with the no-interaction value (inf,
-or 0 for DRAC) on the diagonal and across groups. `*_reference` are plain loops over pairs,
-the oracles of the tests.
+or 0 for DRAC) on the diagonal and across groups. Their plain-loop oracles (`*_reference`) are
+in risk_labels/reference.py.
 
 Definitions (exact, no time stepping):
 
@@ -35,7 +35,6 @@ Definitions (exact, no time stepping):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -44,7 +43,6 @@ from risk_labels.config import SSMConfig
 from risk_labels.geometry import (
     _contact_interval_cs,
     _overlap_cs,
-    box_corners_loop,
     same_group_pairs,
     swept_contact_interval,
 )
@@ -237,179 +235,3 @@ def pet_predicted_pairwise(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
 def pet_predicted(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
     """(N,) least predicted PET over the other agents of the same group, s; inf if none."""
     return _aggregate(states, cfg, _pet_kernel, np.inf, np.minimum, symmetric=True)
-
-
-# ------------------------------------------------------------------------------------------
-# Reference loops (oracles): corners and polygons, one pair at a time
-# ------------------------------------------------------------------------------------------
-
-
-def _corners_of(states: AgentStates, k: int):
-    return box_corners_loop(float(states.x[k]), float(states.y[k]), float(states.psi[k]),
-                            float(states.length[k]), float(states.width[k]))
-
-
-def _edge_normals(poly) -> list[tuple[float, float]]:
-    out = []
-    for k in range(len(poly)):
-        a, b = poly[k], poly[(k + 1) % len(poly)]
-        out.append((-(b[1] - a[1]), b[0] - a[0]))
-    return out
-
-
-def _moving_contact_loop(static, moving, w, axes) -> tuple[float, float]:
-    """Time interval during which polygon `moving` (velocity w) meets polygon `static`."""
-    enter, leave = -math.inf, math.inf
-    for nx, ny in axes:
-        ps = [p[0] * nx + p[1] * ny for p in static]
-        pm = [p[0] * nx + p[1] * ny for p in moving]
-        speed = w[0] * nx + w[1] * ny
-        lo, hi = min(ps) - max(pm), max(ps) - min(pm)  # need lo <= t * speed <= hi
-        if speed == 0.0:
-            if not lo <= 0.0 <= hi:
-                return math.inf, -math.inf
-            continue
-        t1, t2 = lo / speed, hi / speed
-        enter, leave = max(enter, min(t1, t2)), min(leave, max(t1, t2))
-    return enter, leave
-
-
-def _convex_hull_loop(points):
-    pts = sorted(set(points))
-    if len(pts) <= 2:
-        return pts
-
-    def cross(o, a, b):
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    lower, upper = [], []
-    for p in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
-            lower.pop()
-        lower.append(p)
-    for p in reversed(pts):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
-            upper.pop()
-        upper.append(p)
-    return lower[:-1] + upper[:-1]
-
-
-def _others(states: AgentStates, i: int):
-    return [j for j in range(states.n) if j != i and states.group[j] == states.group[i]]
-
-
-def ttc_reference(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
-    """Loop oracle of `ttc`: separating-axis contact interval of the corner polygons, pair by pair."""
-    out = np.full(states.n, np.inf)
-    for i in range(states.n):
-        for j in _others(states, i):
-            a, b = _corners_of(states, i), _corners_of(states, j)
-            w = (float(states.vx[j] - states.vx[i]), float(states.vy[j] - states.vy[i]))
-            enter, leave = _moving_contact_loop(a, b, w, _edge_normals(a) + _edge_normals(b))
-            first = max(enter, 0.0)
-            if first <= leave and first <= cfg.ttc_horizon_s:
-                out[i] = min(out[i], first)
-    return out
-
-
-def _clip_halfplane(poly, keep):
-    """Sutherland-Hodgman clip of a polygon by the half-plane {p : keep(p) >= 0} (keep affine)."""
-    out = []
-    for k in range(len(poly)):
-        p, q = poly[k], poly[(k + 1) % len(poly)]
-        fp, fq = keep(p), keep(q)
-        if fp >= 0:
-            out.append(p)
-        if (fp >= 0) != (fq >= 0):
-            t = fp / (fp - fq)
-            out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])))
-    return out
-
-
-def thw_reference(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
-    """Loop oracle of `thw`: clip each other box to the ego's corridor, take its nearest point ahead."""
-    out = np.full(states.n, np.inf)
-    for i in range(states.n):
-        speed = math.hypot(states.vx[i], states.vy[i])
-        if speed < cfg.stopped_speed:
-            continue
-        c, s = math.cos(states.psi[i]), math.sin(states.psi[i])
-        half = states.width[i] / 2 + cfg.thw_half_width
-        for j in _others(states, i):
-            local = [((px - states.x[i]) * c + (py - states.y[i]) * s,
-                      -(px - states.x[i]) * s + (py - states.y[i]) * c) for px, py in _corners_of(states, j)]
-            clipped = _clip_halfplane(local, lambda p, h=half: h - p[1])
-            clipped = _clip_halfplane(clipped, lambda p, h=half: p[1] + h) if clipped else []
-            if not clipped:
-                continue
-            u = min(p[0] for p in clipped)
-            if u > 0:
-                out[i] = min(out[i], max(u - states.length[i] / 2, 0.0) / speed)
-    return out
-
-
-def _ray_hit_loop(p, r, a, b) -> float:
-    """Least s >= 0 with p + s r on segment ab (inf if none; parallel rays never count)."""
-    ex, ey = b[0] - a[0], b[1] - a[1]
-    den = r[0] * ey - r[1] * ex
-    if den == 0.0:
-        return math.inf
-    qx, qy = a[0] - p[0], a[1] - p[1]
-    s = (qx * ey - qy * ex) / den
-    u = (qx * r[1] - qy * r[0]) / den
-    return s if s >= 0.0 and 0.0 <= u <= 1.0 else math.inf
-
-
-def _dtc_loop(pa, pb, r) -> float:
-    """Distance to collision along r (velocity of polygon a relative to b): each corner of a cast
-    along r onto b's edges, and each corner of b cast along -r onto a's edges; the least travel."""
-    speed = math.hypot(r[0], r[1])
-    best = math.inf
-    for corners, edges, d in ((pa, pb, r), (pb, pa, (-r[0], -r[1]))):
-        for p in corners:
-            for k in range(len(edges)):
-                best = min(best, _ray_hit_loop(p, d, edges[k], edges[(k + 1) % len(edges)]) * speed)
-    return best
-
-
-def drac_reference(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
-    """Loop oracle of `drac`: DTC by casting every corner along the relative velocity onto the
-    other box's edges (Jiao's construction), overlap by separating axes."""
-    from risk_labels.geometry import convex_polygons_overlap_loop
-
-    out = np.zeros(states.n)
-    for i in range(states.n):
-        for j in _others(states, i):
-            a, b = _corners_of(states, i), _corners_of(states, j)
-            r = (float(states.vx[i] - states.vx[j]), float(states.vy[i] - states.vy[j]))
-            if convex_polygons_overlap_loop(a, b):
-                closing = (states.x[j] - states.x[i]) * r[0] + (states.y[j] - states.y[i]) * r[1]
-                value = math.inf if closing > 0 else 0.0
-            else:
-                dtc = _dtc_loop(a, b, r)
-                value = (r[0] ** 2 + r[1] ** 2) / (2.0 * dtc) if math.isfinite(dtc) else 0.0
-            out[i] = max(out[i], value)
-    return out
-
-
-def pet_reference(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
-    """Loop oracle of `pet_predicted`: explicit swept hulls, occupancy intervals by separating axes."""
-    h = cfg.pet_horizon_s
-    out = np.full(states.n, np.inf)
-
-    def occupancy(p, q):
-        box_p = _corners_of(states, p)
-        box_q = _corners_of(states, q)
-        vq = (float(states.vx[q]), float(states.vy[q]))
-        hull = _convex_hull_loop(box_q + [(x + h * vq[0], y + h * vq[1]) for x, y in box_q])
-        vp = (float(states.vx[p]), float(states.vy[p]))
-        enter, leave = _moving_contact_loop(hull, box_p, vp, _edge_normals(hull) + _edge_normals(box_p))
-        return max(enter, 0.0), min(leave, h)
-
-    for i in range(states.n):
-        for j in _others(states, i):
-            in_i, out_i = occupancy(i, j)
-            in_j, out_j = occupancy(j, i)
-            if in_i <= out_i and in_j <= out_j:
-                out[i] = min(out[i], max(in_j - out_i, in_i - out_j, 0.0))
-    return out

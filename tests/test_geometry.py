@@ -11,13 +11,11 @@ from risk_labels.geometry import (
     box_box_closest,
     box_box_distance,
     box_corners,
-    box_corners_loop,
     box_overlap,
-    convex_polygon_distance_loop,
-    convex_polygons_overlap_loop,
     same_group_pairs,
     ttc_boxes,
 )
+from risk_labels.reference import box_corners_loop, convex_polygon_distance_loop, convex_polygons_overlap_loop
 
 CAR = (4.5, 1.8)
 

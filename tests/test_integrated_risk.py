@@ -9,7 +9,8 @@ import pytest
 
 from risk_labels.config import GridConfig, RiskLabelConfig
 from risk_labels.drf import curvature_from_track
-from risk_labels.integrated import integrated_risk, integrated_risk_reference
+from risk_labels.integrated import integrated_risk
+from risk_labels.reference import integrated_risk_reference
 from risk_labels.types import AgentStates
 
 CFG = RiskLabelConfig()

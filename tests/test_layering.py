@@ -21,6 +21,12 @@ ALLOWED: dict[str, set[str]] = {
     "training": {"risk_labels", "model"},
 }
 NUMPY_ONLY_MODULES = ("model/features.py", "model/maps.py", "model/polylines.py")
+# `service` runs without torch: of our code it may import only these numpy-only modules
+SERVICE_MAY_IMPORT = {
+    "model.features", "model.maps", "model.polylines", "model.checksum",
+    "risk_labels.types", "risk_labels.config", "risk_labels.cli_common",
+}
+PRODUCTION = ("risk_labels", "model", "training", "service", "riskscreen")
 
 
 def _imported_modules(path: Path) -> set[str]:
@@ -61,6 +67,46 @@ def test_no_package_imports_one_downstream_of_it(package):
 def test_feature_modules_import_no_torch(module):
     names = _imported_top_levels(REPO / module)
     assert not names & {"torch", "training", "service"}, sorted(names)
+
+
+def test_service_imports_only_numpy_only_modules_of_ours():
+    bad = []
+    for path in sorted((REPO / "service").rglob("*.py")):
+        for name in sorted(_imported_modules(path)):
+            top = name.split(".")[0]
+            ours_not_allowed = top in OURS and top != "service" and name not in SERVICE_MAY_IMPORT
+            if top in {"torch", "training"} or ours_not_allowed:
+                bad.append(f"{path.relative_to(REPO)} imports {name}")
+    assert not bad, bad
+
+
+def test_service_allowed_modules_are_numpy_only():
+    """What service may import must itself stay clear of torch and training."""
+    for module in sorted(SERVICE_MAY_IMPORT):
+        path = REPO / (module.replace(".", "/") + ".py")
+        assert not _imported_top_levels(path) & {"torch", "training", "onnx"}, module
+
+
+def _imports_reference(path: Path) -> bool:
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import) and any(a.name == "risk_labels.reference" for a in node.names):
+            return True
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and (
+            node.module == "risk_labels.reference"
+            or (node.module == "risk_labels" and any(a.name == "reference" for a in node.names))
+        ):
+            return True
+    return False
+
+
+def test_production_code_never_imports_the_loop_oracles(tmp_path):
+    """risk_labels/reference.py is for tests and bench only."""
+    probe = tmp_path / "m.py"
+    probe.write_text("def f():\n    from risk_labels import reference, ssm\n")
+    assert _imports_reference(probe)
+    bad = [str(p.relative_to(REPO)) for package in PRODUCTION for p in sorted((REPO / package).rglob("*.py"))
+           if p.name != "reference.py" and _imports_reference(p)]
+    assert not bad, bad
 
 
 def test_riskscreen_package_root_imports_nothing_of_ours():

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from risk_labels.config import PodarConfig
-from risk_labels.podar import num_steps, podar, podar_pairwise, podar_reference, predict_motion
+from risk_labels.podar import num_steps, podar, podar_pairwise, predict_motion
+from risk_labels.reference import podar_reference
 from risk_labels.types import AgentStates
 
 CFG = PodarConfig()

@@ -7,16 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from risk_labels import ssm
+from risk_labels import reference, ssm
 from risk_labels.config import SSMConfig
 from risk_labels.types import AgentStates
 
 CFG = SSMConfig()
 FAST_AND_REFERENCE = [
-    (ssm.ttc, ssm.ttc_reference),
-    (ssm.thw, ssm.thw_reference),
-    (ssm.drac, ssm.drac_reference),
-    (ssm.pet_predicted, ssm.pet_reference),
+    (ssm.ttc, reference.ttc_reference),
+    (ssm.thw, reference.thw_reference),
+    (ssm.drac, reference.drac_reference),
+    (ssm.pet_predicted, reference.pet_reference),
 ]
 
 
@@ -228,19 +228,17 @@ def test_chunking_does_not_change_results():
 
 
 def _ttc_by_ray_casting(states: AgentStates, horizon: float) -> np.ndarray:
-    """(N, N) TTC from an independent construction: DTC by corner rays (ssm._dtc_loop) / |dv|."""
-    from risk_labels.geometry import convex_polygons_overlap_loop
-
+    """(N, N) TTC from an independent construction: DTC by corner rays (reference.dtc_loop) / |dv|."""
     out = np.full((states.n, states.n), np.inf)
     for i in range(states.n):
-        for j in ssm._others(states, i):
-            a, b = ssm._corners_of(states, i), ssm._corners_of(states, j)
-            if convex_polygons_overlap_loop(a, b):
+        for j in reference.others_in_group(states, i):
+            a, b = reference.corners_of(states, i), reference.corners_of(states, j)
+            if reference.convex_polygons_overlap_loop(a, b):
                 out[i, j] = 0.0
                 continue
             r = (float(states.vx[i] - states.vx[j]), float(states.vy[i] - states.vy[j]))
             speed = math.hypot(*r)
-            t = ssm._dtc_loop(a, b, r) / speed if speed > 0 else math.inf
+            t = reference.dtc_loop(a, b, r) / speed if speed > 0 else math.inf
             out[i, j] = t if t <= horizon else math.inf
     return out
 
