@@ -117,24 +117,35 @@ def _parse(path: Path) -> MapData:
     node_xy = dict(zip(node_ids, xy, strict=True))
     ways: dict[int, tuple[np.ndarray, dict[str, str]]] = {}
     for w in root.iter("way"):
-        wid = int(w.attrib["id"])
-        tags = {t.attrib["k"]: t.attrib["v"] for t in w.iter("tag")}
         try:
-            pts = np.array([node_xy[int(r.attrib["ref"])] for r in w.iter("nd")], dtype=np.float64)
-        except KeyError as exc:
-            raise MapParseError(f"map {path}: way {wid} refers to missing node {exc.args[0]}") from None
+            wid = int(w.attrib["id"])
+            tags = {t.attrib["k"]: t.attrib["v"] for t in w.iter("tag")}
+            refs = [int(r.attrib["ref"]) for r in w.iter("nd")]
+        except (KeyError, ValueError):
+            raise MapParseError(
+                f"map {path}: way {w.attrib.get('id', '?')} lacks a valid id, node ref or tag k/v"
+            ) from None
+        missing = [r for r in refs if r not in node_xy]
+        if missing:
+            raise MapParseError(f"map {path}: way {wid} refers to missing node {missing[0]}")
+        pts = np.array([node_xy[r] for r in refs], dtype=np.float64)
         ways[wid] = (pts.reshape(-1, 2), tags)
     polylines: list[Polyline] = []
     lanelets = 0
     for rel in root.iter("relation"):
-        tags = {t.attrib["k"]: t.attrib["v"] for t in rel.iter("tag")}
-        if tags.get("type") != "lanelet":
-            continue
-        roles = {
-            m.attrib.get("role"): int(m.attrib["ref"])
-            for m in rel.iter("member")
-            if m.attrib.get("type") == "way"
-        }
+        try:
+            tags = {t.attrib["k"]: t.attrib["v"] for t in rel.iter("tag")}
+            if tags.get("type") != "lanelet":
+                continue
+            roles = {
+                m.attrib.get("role"): int(m.attrib["ref"])
+                for m in rel.iter("member")
+                if m.attrib.get("type") == "way"
+            }
+        except (KeyError, ValueError):
+            raise MapParseError(
+                f"map {path}: relation {rel.attrib.get('id', '?')} lacks a valid member ref or tag k/v"
+            ) from None
         if (
             "left" not in roles
             or "right" not in roles
@@ -152,7 +163,9 @@ def _parse(path: Path) -> MapData:
         if tags.get("type") in SKIPPED_WAY_TYPES or len(pts) < 2:
             continue
         polylines.append(Polyline(way_polyline_type(tags), pts))
-    assert all(p.type in POLYLINE_TYPES for p in polylines)
+    unknown = sorted({p.type for p in polylines} - set(POLYLINE_TYPES))
+    if unknown:  # way_polyline_type maps every tag combination onto POLYLINE_TYPES
+        raise MapParseError(f"map {path}: polyline types {unknown} are not in POLYLINE_TYPES")
     return MapData(name=path.name.removesuffix(MAP_SUFFIX), polylines=tuple(polylines), num_lanelets=lanelets)
 
 

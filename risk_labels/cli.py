@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -74,29 +73,21 @@ def label(
     ),
 ) -> None:
     """Label every agent at every frame with physics risk and surrogate safety measures."""
-    from tqdm import tqdm
-
     from risk_labels.pipeline import label_files
+    from risk_labels.progress import progress as progress_bar
     from risk_labels.recordings import RecordingError
 
     cfg = _config(config, overrides)
     names = _metrics(metrics)
     files = _files(paths)
     started = time.perf_counter()
-    bar = tqdm(
-        total=None,
-        unit=" agent-frames",
-        unit_scale=True,
-        desc="labelling",
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
-    done = {"files": 0}
+    bar = progress_bar(total=len(files), unit="files", desc="labelling")
+    done = {"rows": 0}
 
     def progress(result) -> None:
-        done["files"] += 1
-        bar.update(result.agent_frames)
-        bar.set_postfix_str(f"files {done['files']}/{len(files)}")
+        done["rows"] += result.agent_frames
+        bar.update(1)
+        bar.set_postfix_str(f"{done['rows']:,} agent-frames")
 
     try:
         summary = label_files(
@@ -132,9 +123,13 @@ def plot_track(
     from risk_labels.pipeline import label_recording
     from risk_labels.plots import plot_track as draw
     from risk_labels.plots import track_frames
-    from risk_labels.recordings import RecordingError, load_recording
+    from risk_labels.recordings import RecordingError, find_recording_files, load_recording
 
     cfg = _config(config, overrides)
+    if recording.is_dir():
+        found = find_recording_files(recording)
+        hint = f", e.g. {found[0]}" if found else " (this one holds no .csv / .csv.gz recordings)"
+        raise fail(f"{recording} is a folder: plot-track draws one recording file; pass a file{hint}")
     if not recording.is_file():
         raise fail(f"{recording}: no such file")
     try:

@@ -18,12 +18,30 @@ T = TypeVar("T")
 RECORDING_PATHS_HELP = (
     "Recording files (csv / csv.gz, INTERACTION or INTERPRET case format) or folders searched recursively."
 )
+REQUIRE_MAPS_HELP = "Stop (exit 2) when a scenario has no <scenario>.osm map, instead of warning."
 
 
 def fail(message: str) -> typer.Exit:
     """Print `Error: message` in red on stderr (no traceback); return the exit (code 2) to raise."""
     typer.secho(f"Error: {message}", err=True, fg="red")
     return typer.Exit(code=2)
+
+
+def warn(message: str) -> None:
+    """Print `Warning: message` in yellow on stderr (the run goes on)."""
+    typer.secho(f"Warning: {message}", err=True, fg="yellow")
+
+
+def check_maps(missing: dict[str, int], require_maps: bool) -> None:
+    """Warn once per scenario without a map ({scenario: files}); with `--require-maps`, exit 2."""
+    if not missing:
+        return
+    listed = ", ".join(f"{s} ({n} file{'s' if n != 1 else ''})" for s, n in missing.items())
+    if require_maps:
+        raise fail(f"--require-maps: no <scenario>.osm map for {listed}")
+    for scenario, n in missing.items():
+        warn(f"no map for scenario {scenario}: its {n} file{'s' if n != 1 else ''} get windows without "
+             "polylines (recorded in the shard metadata; --require-maps makes this an error)")
 
 
 def load_stage_config(cls: type[T], config: Path | None, overrides: Iterable[str] | None = None,

@@ -18,6 +18,7 @@ import csv
 import gzip
 import io
 import re
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +44,9 @@ VRU_HEADING_MIN_SPEED = 0.2
 
 _CASE_SUFFIX = re.compile(r"_(train|val|test|validation)$")
 
+# what a truncated or corrupt file (gzip stream, bytes) raises while it is being read
+_READ_ERRORS = (OSError, EOFError, UnicodeDecodeError, zlib.error)
+
 
 class RecordingError(ValueError):
     """A recording file is malformed; names the file, the 1-based line and the column."""
@@ -56,6 +60,23 @@ class RecordingError(ValueError):
         if column is not None:
             where += f", column {column!r}"
         super().__init__(f"{where}: {reason}")
+
+    def __reduce__(self):
+        # rebuilt from its four fields, so it crosses process pools intact (labelling workers)
+        return type(self), (self.path, self.line, self.column, self.reason)
+
+
+def _unreadable(path: Path, exc: BaseException) -> RecordingError:
+    """The RecordingError for a file that cannot be read through (corrupt gzip, bad bytes)."""
+    kind = "corrupt or truncated gzip data" if path.name.endswith(".gz") else "unreadable bytes"
+    name = "zlib.error" if isinstance(exc, zlib.error) else type(exc).__name__
+    return RecordingError(path, None, None, f"cannot read file: {kind} ({name}: {exc})")
+
+
+def _plain(value) -> str:
+    """A number as it would be written in the CSV (no numpy repr such as np.float64(-4.2))."""
+    v = float(value)
+    return str(int(v)) if v.is_integer() and abs(v) < 1e15 else repr(v)
 
 
 @dataclass
@@ -98,8 +119,10 @@ def read_header(path: str | Path) -> list[str]:
             first = fh.readline()
     except FileNotFoundError:
         raise RecordingError(p, None, None, "file does not exist") from None
-    except (OSError, UnicodeDecodeError, EOFError) as exc:
-        raise RecordingError(p, None, None, f"cannot read file ({exc})") from None
+    except IsADirectoryError:
+        raise RecordingError(p, None, None, "is a folder, not a recording file") from None
+    except _READ_ERRORS as exc:
+        raise _unreadable(p, exc) from None
     if not first.strip():
         raise RecordingError(p, 1, None, "empty file (no header)")
     return [c.strip() for c in next(csv.reader([first]))]
@@ -145,9 +168,9 @@ def _read_fast(path: Path, header: list[str]) -> _Rows | None:
             convert_options=pacsv.ConvertOptions(column_types=types, include_columns=wanted),
         )
     except (pa.ArrowInvalid, pa.ArrowTypeError):
-        return None
-    except OSError as exc:
-        raise RecordingError(path, None, None, f"cannot read file ({exc})") from None
+        return None  # the slow parser names the line (or the read error)
+    except _READ_ERRORS as exc:
+        raise _unreadable(path, exc) from None
     if invalid:
         return None
     n = table.num_rows
@@ -172,6 +195,13 @@ def _read_slow(path: Path, header: list[str]) -> _Rows:
     """Line-exact parser for files pyarrow rejects: finds every unparsable value with its line."""
     int_cols = set(_int_columns(header))
     index = {c: header.index(c) for c in header if c in int_cols or c in FLOAT_COLUMNS or c == "agent_type"}
+    try:
+        return _read_slow_rows(path, header, index, int_cols)
+    except _READ_ERRORS as exc:
+        raise _unreadable(path, exc) from None
+
+
+def _read_slow_rows(path: Path, header: list[str], index: dict[str, int], int_cols: set[str]) -> _Rows:
     values: dict[str, list] = {c: [] for c in index}
     lines: list[int] = []
     bad: list[bool] = []
@@ -284,9 +314,9 @@ def _validate(
         problems.append((np.isinf(v), c, "infinite value"))
     for c in ("length", "width"):
         v = cols[c]
-        problems.append((v <= 0, c, lambda i, c=c: f"must be positive, got {cols[c][i]!r}"))
+        problems.append((v <= 0, c, lambda i, c=c: f"must be positive, got {_plain(cols[c][i])}"))
 
-    # Duplicates and order: within each (case, track), frames must strictly increase in file order.
+    # Duplicates, then order: within each (case, track), frames must strictly increase in file order.
     bad_so_far = np.zeros(n, dtype=bool)
     for mask, _, _ in problems:
         bad_so_far |= mask
@@ -294,18 +324,35 @@ def _validate(
     case = cols[CASE_COLUMN] if is_case else np.zeros(n, dtype=np.int64)
     track, frame = cols["track_id"], cols["frame_id"]
     dup = np.zeros(n, dtype=bool)
+    first_line = np.zeros(n, dtype=np.int64)  # of a duplicate: the line of the row it repeats
     order = np.zeros(n, dtype=bool)
     if ok.size:
-        srt = ok[np.lexsort((track[ok], case[ok]))]  # stable: keeps file order inside a track
+        # a repeat of an earlier (case, track, frame), wherever it sits in the file
+        by_key = ok[np.lexsort((rows.line[ok], frame[ok], track[ok], case[ok]))]
+        same = ((case[by_key][1:] == case[by_key][:-1]) & (track[by_key][1:] == track[by_key][:-1])
+                & (frame[by_key][1:] == frame[by_key][:-1]))
+        run_start = np.maximum.accumulate(np.where(np.r_[True, ~same], np.arange(by_key.size), 0))
+        repeat = by_key[1:][same]
+        dup[repeat] = True
+        first_line[repeat] = rows.line[by_key[run_start[1:][same]]]
+        # out of order: a (non-duplicate) frame below one seen earlier in the same track
+        rest = ok[~dup[ok]]
+        srt = rest[np.lexsort((track[rest], case[rest]))]  # stable: keeps file order inside a track
         gkey = np.stack([case[srt], track[srt]], axis=1)
         new_group = np.ones(srt.size, dtype=bool)
         new_group[1:] = np.any(gkey[1:] != gkey[:-1], axis=1)
         gid = np.cumsum(new_group) - 1
-        f = frame[srt] - frame[srt].min()
+        f = frame[srt] - frame[srt].min() if srt.size else frame[srt]
         prev = _group_cummax_prev(gid, f)
-        dup[srt[f == prev]] = True
         order[srt[(f < prev) & (prev >= 0)]] = True
-    problems.append((dup, "frame_id", lambda i: f"duplicate (track_id={track[i]}, frame_id={frame[i]})"))
+    problems.append(
+        (
+            dup,
+            "frame_id",
+            lambda i: f"duplicate row for (track_id={track[i]}, frame_id={frame[i]}): "
+            f"lines {first_line[i]} and {rows.line[i]}",
+        )
+    )
     problems.append(
         (
             order,
@@ -331,12 +378,12 @@ def _validate(
             line = int(rows.line[i])
             if best is not None and best[0] <= line:
                 continue
-            if reason is None:
-                assert rows.first_bad is not None
-                best = rows.first_bad
+            if reason is None:  # a value the parser could not read; it recorded the first one
+                best = rows.first_bad or (line, None, "unparsable value")
             else:
                 best = (line, column, reason(i) if callable(reason) else str(reason))
-        assert best is not None
+        if best is None:  # cannot happen: something was counted as skipped
+            raise RecordingError(path, None, None, f"{skipped} bad rows")
         raise RecordingError(path, best[0], best[1], best[2] + " (use --skip-bad-rows to drop bad rows)")
     return ~drop, agent_type, skipped
 
@@ -443,6 +490,14 @@ def _parse(path: Path, skip_bad_rows: bool) -> tuple[bool, dict[str, np.ndarray]
 def case_scenario(path: str | Path) -> str:
     """Scenario of a case file from its name: `DR_USA_Intersection_GL_train` -> `DR_USA_Intersection_GL`."""
     return _CASE_SUFFIX.sub("", _stem(Path(path)))
+
+
+def file_scenario(path: str | Path) -> str:
+    """The scenario a file's recordings get, from its header alone: the parent folder of a
+    continuous recording, the file name of a case file (as `load_recordings` names them)."""
+    if CASE_COLUMN in read_header(path):
+        return case_scenario(path)
+    return recording_name(path)[1]
 
 
 def load_recording(

@@ -112,6 +112,18 @@ def test_synthetic_osm(tmp_path):
     assert sorted(m.types()) == ["centerline", "lane_dashed", "road_border"]  # traffic sign skipped
     cl = next(p.points for p in m.polylines if p.type == "centerline")
     assert np.allclose(cl[:, 1], 0.0, atol=1e-3) and cl[-1, 0] > cl[0, 0]  # left bound north: travel east
+    node = "<node id='1' lat='0' lon='0'/>"
+    for k, (body, reason) in enumerate((
+        ("<way id='1'><nd ref='99'/></way>", "missing node 99"),
+        ("<way id='x'><nd ref='1'/></way>", "way x lacks a valid id"),
+        (node + "<way id='2'><nd ref='1'/><tag v='a'/></way>", "way 2"),
+        ("<relation id='5'><member type='way' ref='?' role='left'/><tag k='type' v='lanelet'/></relation>",
+         "relation 5 lacks a valid"),
+    )):
+        broken = tmp_path / f"Broken{k}.osm"
+        broken.write_text(f"<osm>{body}</osm>")
+        with pytest.raises(MapParseError, match=reason):
+            load_map(broken)
     bad = tmp_path / "Bad.osm"
     bad.write_text("<osm><way id='1'><nd ref='99'/></way>")
     with pytest.raises(MapParseError, match="Bad.osm"):

@@ -184,7 +184,19 @@ def test_duplicate_track_frame_is_reported_at_the_second_occurrence(tmp_path):
     with pytest.raises(RecordingError, match="duplicate") as info:
         load_recording(path)
     assert (info.value.line, info.value.column) == (13, "frame_id")
+    assert "lines 12 and 13" in str(info.value)
     assert load_recording(path, skip_bad_rows=True).skipped_rows == 1
+
+
+def test_duplicate_after_later_frames_is_a_duplicate_naming_both_lines(tmp_path):
+    """A repeated (track_id, frame_id) further down the track is a duplicate, not "out of order"."""
+    lines = list(ROWS)
+    lines.insert(20, lines[3])  # track 1, frame 4 again after frames 5..20
+    path = write(tmp_path, lines)
+    with pytest.raises(RecordingError, match=r"duplicate row for \(track_id=1, frame_id=4\): lines 5 and 22"):
+        load_recording(path)
+    rec = load_recording(path, skip_bad_rows=True)
+    assert rec.skipped_rows == 1 and rec.valid.sum() == len(ROWS)
 
 
 def test_frames_out_of_order_within_a_track(tmp_path):
@@ -297,3 +309,51 @@ def test_real_case_file_loads(data_root, tmp_path):
     assert all(np.all(np.isfinite(r.psi[r.valid])) for r in recs)  # pedestrians get a heading
     shutil.copy(src, tmp_path / "copy.csv.gz")
     assert len(load_recordings(tmp_path)) == len(recs)
+
+
+def corrupt_gzip(tmp_path: Path, name: str = "SCEN_A/vehicle_tracks_000.csv.gz") -> Path:
+    """A gzip recording whose deflate stream is damaged a few hundred bytes in (past the header
+    line): zlib fails mid-file with e.g. 'invalid distance too far back'."""
+    path = write(tmp_path, ROWS * 4, name=name)
+    data = bytearray(path.read_bytes())
+    for k in range(300, 308):
+        data[k] ^= 0xFF
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_corrupt_gzip_is_a_recording_error_naming_the_file(tmp_path):
+    path = corrupt_gzip(tmp_path)
+    with pytest.raises(RecordingError, match="corrupt or truncated gzip") as info:
+        load_recording(path)
+    assert info.value.path == str(path) and str(path) in str(info.value)
+
+
+def test_truncated_gzip_is_a_recording_error(tmp_path):
+    path = write(tmp_path, ROWS, name="SCEN_A/vehicle_tracks_001.csv.gz")
+    path.write_bytes(path.read_bytes()[:-40])
+    with pytest.raises(RecordingError, match="cannot read file"):
+        load_recording(path)
+
+
+def test_messages_print_plain_numbers(tmp_path):
+    lines = list(ROWS)
+    lines[4] = replace_field(lines[4], "width", "-4.2")
+    path = write(tmp_path, lines)
+    with pytest.raises(RecordingError, match=r"must be positive, got -4\.2 ") as info:
+        load_recording(path)
+    assert "np." not in str(info.value)
+
+
+def test_recording_error_survives_pickling():
+    """Labelling workers send it through a process pool."""
+    import pickle
+
+    err = pickle.loads(pickle.dumps(RecordingError("a/b.csv", 7, "x", "not a number: 'abc'")))
+    assert (err.path, err.line, err.column, err.reason) == ("a/b.csv", 7, "x", "not a number: 'abc'")
+    assert str(err) == "a/b.csv, line 7, column 'x': not a number: 'abc'"
+
+
+def test_a_folder_is_not_a_recording_file(tmp_path):
+    with pytest.raises(RecordingError, match="is a folder"):
+        load_recording(tmp_path)

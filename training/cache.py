@@ -21,7 +21,9 @@ W windows, agents padded to the shard's largest window N (>= 1), H history, F fu
 | `poly_points` | (sum poly_len, 2) float64 | all polyline points, window by window |
 
 A shard is rebuilt when its meta no longer matches (format version, source file size/mtime,
-feature or risk config hash, labels source, map file).
+feature or risk config hash, labels source, map file). A scenario without a map is built with no
+polylines and says so in the meta (`map: null`, `map_missing: true`); `scenarios_without_map`
+lets the CLIs warn once per scenario (or refuse, with `--require-maps`).
 """
 
 from __future__ import annotations
@@ -76,6 +78,53 @@ def shard_path(cache_dir: str | Path, source: str | Path) -> Path:
 
     name, _ = recording_name(source)
     return Path(cache_dir) / (name.replace("/", "__") + ".npz")
+
+
+def check_shard_names(files: Sequence[Path], cache_dir: str | Path) -> None:
+    """Raise ValueError when two different files would write the same shard (same
+    `<parent folder>__<stem>`, e.g. one scenario folder under two roots), naming both."""
+    seen: dict[Path, Path] = {}
+    for f in files:
+        shard = shard_path(cache_dir, f)
+        if shard in seen and seen[shard] != f:
+            raise ValueError(f"{seen[shard]} and {f} would both be cached as {shard.name}; "
+                             "pass only one of them (or use separate --cache-dir folders)")
+        seen[shard] = f
+
+
+def recording_files(paths: Iterable[str | Path]) -> list[Path]:
+    """Resolved recording files under `paths`, sorted; FileNotFoundError for a path without any."""
+    from risk_labels.recordings import find_recording_files
+
+    files: set[Path] = set()
+    for p in paths:
+        found = find_recording_files(p)
+        if not found:
+            raise FileNotFoundError(f"{p}: no .csv or .csv.gz recordings in this folder")
+        files.update(f.resolve() for f in found)
+    return sorted(files)
+
+
+def scenarios_without_map(files: Iterable[Path], maps_dir: str | Path | None = None) -> dict[str, int]:
+    """{scenario: number of its files} for the scenarios of `files` that have no map (`find_map`)."""
+    from risk_labels.recordings import file_scenario
+
+    out: dict[str, int] = {}
+    for f in files:
+        scenario = file_scenario(f)
+        if find_map(scenario, recording_path=f, maps_dir=maps_dir) is None:
+            out[scenario] = out.get(scenario, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def maps_missing_in_shards(shards: Iterable[str | Path]) -> list[str]:
+    """Scenarios whose windows in these shards were cut without a map (sorted)."""
+    out = set()
+    for shard in shards:
+        meta = read_shard_meta(shard)
+        if meta.get("map") is None:
+            out.add(str(meta.get("scenario", "")))
+    return sorted(out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -387,6 +436,7 @@ def build_shard(
         num_recordings=len(recs),
         windows=len(windows),
         scenario=scenario,
+        map_missing=map_path is None,
         feature_config=config_to_dict(feature_cfg),
     )
     write_shard(out, windows, meta, feature_cfg)
@@ -407,18 +457,19 @@ def build_cache(
     """Build (or refresh) the shards of every recording file under `paths`, in a process pool.
 
     Returns one ShardResult per file, in file order. Up-to-date shards are kept (`rebuilt=False`).
+    FileNotFoundError when a path holds no recording, ValueError when two files would share a
+    shard name (`check_shard_names`); a corrupt file raises its RecordingError (a ValueError).
     """
-    from tqdm import tqdm
-
-    from risk_labels.recordings import find_recording_files
+    from risk_labels.progress import progress as progress_bar
 
     risk_cfg = risk_cfg or RiskLabelConfig()
     feature_cfg = feature_cfg or FeatureConfig()
-    files = sorted({f.resolve() for p in paths for f in find_recording_files(p)})
+    files = recording_files(paths)
+    check_shard_names(files, cache_dir)
     Path(cache_dir).mkdir(parents=True, exist_ok=True)
     args = (cache_dir, risk_cfg, feature_cfg, labels_parquet, maps_dir, force)
     results: dict[Path, ShardResult] = {}
-    bar = tqdm(total=len(files), desc="build-cache", unit="file", disable=not progress)
+    bar = progress_bar(total=len(files), desc="build-cache", unit="files", disable=not progress)
     try:
         if workers <= 1 or len(files) <= 1:
             for f in files:

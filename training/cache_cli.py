@@ -7,7 +7,14 @@ from pathlib import Path
 
 import typer
 
-from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, load_stage_config, require_inputs
+from risk_labels.cli_common import (
+    RECORDING_PATHS_HELP,
+    REQUIRE_MAPS_HELP,
+    check_maps,
+    fail,
+    load_stage_config,
+    require_inputs,
+)
 
 
 def build_cache_command(
@@ -50,6 +57,7 @@ def build_cache_command(
         help="TOML overriding FeatureConfig (history, future, max_agents, map_radius_m, ...).",
     ),
     force: bool = typer.Option(False, "--force", help="Rebuild shards even when they are up to date."),
+    require_maps: bool = typer.Option(False, "--require-maps", help=REQUIRE_MAPS_HELP),
 ) -> None:
     """Build the window cache that `riskscreen train` reads.
 
@@ -60,13 +68,14 @@ def build_cache_command(
     """
     from model.features import FeatureConfig
     from risk_labels.config import RiskLabelConfig
-    from training.cache import build_cache
+    from training.cache import build_cache, recording_files, scenarios_without_map
 
     risk_cfg = load_stage_config(RiskLabelConfig, config)
     feat_cfg = load_stage_config(FeatureConfig, feature_config)
     require_inputs(paths, maps=maps, labels=labels)
     started = time.perf_counter()
     try:
+        check_maps(scenarios_without_map(recording_files(paths), maps), require_maps)
         results = build_cache(
             paths,
             cache_dir,

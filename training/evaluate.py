@@ -123,7 +123,7 @@ def evaluate(
     progress: bool = True,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """{predictor: {"overall" | scenario: metrics}}; the model's groups also carry `loss`."""
-    from tqdm import tqdm
+    from risk_labels.progress import progress as progress_bar
 
     acc: dict[str, dict[str, _Acc]] = {p: defaultdict(_Acc) for p in PREDICTORS}
     loader = make_loader(
@@ -134,7 +134,7 @@ def evaluate(
         agent_bucket=agent_bucket,
         polyline_bucket=polyline_bucket,
     )
-    for batch in tqdm(loader, desc="evaluate", unit="batch", disable=not progress, leave=False):
+    for batch in progress_bar(loader, desc="evaluate", unit="batch", disable=not progress, leave=False):
         out = predict(batch)
         tt, tv = batch["target_traj"], batch["target_valid"]
         rv = batch["target_risk_valid"].numpy()

@@ -357,8 +357,9 @@ def read_ranked(path: str | Path) -> tuple[Any, dict[str, Any]]:
 
 
 def screen_metadata(model: OnnxScreener, no_attn: OnnxScreener | None, cfg: ScreenConfig,
-                    paths: Sequence[str | Path]) -> dict[str, Any]:
-    """What produced the table (stored in the Parquet schema metadata, read by the report)."""
+                    paths: Sequence[str | Path], maps_missing: Sequence[str] = ()) -> dict[str, Any]:
+    """What produced the table (stored in the Parquet schema metadata, read by the report);
+    `maps_missing`: scenarios whose windows were cut without a map."""
 
     from model.checksum import sha256_file
 
@@ -375,4 +376,5 @@ def screen_metadata(model: OnnxScreener, no_attn: OnnxScreener | None, cfg: Scre
         "model": ident(model),
         "model_no_attn": ident(no_attn) if no_attn is not None else None,
         "inputs": [str(p) for p in paths],
+        "maps_missing": sorted(maps_missing),
     }

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import typer
 
-from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, require_inputs
+from risk_labels.cli_common import RECORDING_PATHS_HELP, REQUIRE_MAPS_HELP, check_maps, fail, require_inputs
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "model" / "bundled" / "riskscreen-small.onnx"
 
@@ -62,12 +62,13 @@ def screen_command(
     threads: int = typer.Option(1, "--threads", min=1, help="onnxruntime intra-op threads."),
     report: Path | None = typer.Option(None, "--report", help="Also write `riskscreen report` into this "
                                        "folder (with the example figure, from --model and --cache-dir)."),
+    require_maps: bool = typer.Option(False, "--require-maps", help=REQUIRE_MAPS_HELP),
 ) -> None:
     """Rank windows by predicted risk (see SCREEN_HELP)."""
     import numpy as np
 
     from risk_labels.recordings import find_recording_files, recording_name
-    from training.cache import recording_file
+    from training.cache import maps_missing_in_shards, recording_file, scenarios_without_map
     from training.screen import (
         OnnxScreener,
         ScreenConfig,
@@ -104,6 +105,7 @@ def screen_command(
     if not files:
         raise fail("no recording file under PATH is in the requested split")
     try:
+        check_maps(scenarios_without_map(files, maps), require_maps)
         shards = window_shards(files, cache_dir, scorer.feature_cfg, maps_dir=maps, labels_table=labels,
                                workers=workers)
     except (FileNotFoundError, ValueError) as exc:
@@ -114,7 +116,8 @@ def screen_command(
     n = len(ranked["score"])
     if n == 0:
         raise fail("no windows: the recordings are shorter than history + future frames")
-    write_ranked(ranked, out, screen_metadata(scorer, other, cfg, paths))
+    no_map = maps_missing_in_shards(s for s, _ in shards)
+    write_ranked(ranked, out, screen_metadata(scorer, other, cfg, paths, maps_missing=no_map))
     pos = int(ranked["label"].sum())
     for m in (scorer, other):
         if m is not None and m.rejected:
