@@ -49,6 +49,7 @@ def _files(paths: list[Path]):
 def label(
     paths: list[Path] = typer.Argument(
         ...,
+        metavar="PATHS",
         help=RECORDING_PATHS_HELP,
         show_default=False,
     ),
@@ -110,7 +111,8 @@ def label(
 
 
 def plot_track(
-    recording: Path = typer.Argument(..., help="One recording file (csv / csv.gz).", show_default=False),
+    recording: Path = typer.Argument(..., help="One recording file (csv / csv.gz).", show_default=False,
+                                     metavar="RECORDING"),
     track_id: int = typer.Option(..., "--track-id", "-t", help="track_id of the agent to draw."),
     out: Path = typer.Option(Path("track.png"), "--out", "-o", help="PNG to write."),
     first_frame: int | None = typer.Option(None, "--first-frame", help="Start the plot at this frame_id."),
@@ -185,6 +187,7 @@ def _hist_values(paths: list[Path], cfg, workers: int):
 def plot_hist(
     paths: list[Path] = typer.Argument(
         ...,
+        metavar="PATHS",
         help="Recording files/folders to label, or label .parquet files written by `riskscreen label`.",
         show_default=False,
     ),

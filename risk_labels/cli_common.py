@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import typer
+from typer.core import TyperCommand
 
 T = TypeVar("T")
 
@@ -19,6 +20,22 @@ RECORDING_PATHS_HELP = (
     "Recording files (csv / csv.gz, INTERACTION or INTERPRET case format) or folders searched recursively."
 )
 REQUIRE_MAPS_HELP = "Stop (exit 2) when a scenario has no <scenario>.osm map, instead of warning."
+
+
+class PlainUsageCommand(TyperCommand):
+    """Usage lines in the usual notation, `riskscreen label [OPTIONS] PATHS...`, instead of this
+    typer's `{paths}...` for required arguments (optional ones stay in brackets)."""
+
+    def collect_usage_pieces(self, ctx) -> list[str]:
+        pieces = [self.options_metavar] if self.options_metavar else []
+        for param in self.get_params(ctx):
+            if param.param_type_name != "argument":
+                pieces.extend(param.get_usage_pieces(ctx))
+                continue
+            name = (param.metavar or param.name or "").upper()
+            name = name if param.required else f"[{name}]"
+            pieces.append(name + ("..." if param.nargs != 1 else ""))
+        return pieces
 
 
 def fail(message: str) -> typer.Exit:

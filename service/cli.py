@@ -12,7 +12,7 @@ from typing import Any, Optional
 
 import typer
 
-from service.config import env_var, knob_help, knob_names, knob_type
+from service.config import ServiceConfig, env_var, knob_help, knob_names, knob_type
 
 SERVE_HELP = """Serve the predictor over HTTP (POST /score, /docs) and gRPC (riskscreen.v1.RiskScorer).
 
@@ -64,13 +64,22 @@ def _build_serve_command():
         )
     ]
     annotations: dict[str, Any] = {"config": Optional[str], "return": None}  # noqa: UP045
+    defaults = ServiceConfig()
     for name in knob_names():
         flag = "--" + name.replace("_", "-")
         kind = knob_type(name)
         decls = [f"{flag}/--no-{name.replace('_', '-')}"] if kind is bool else [flag]
-        option = typer.Option(
-            None, *decls, help=f"{knob_help(name)} (env {env_var(name)})", show_default=False
-        )
+        # the option itself defaults to None (unset: env / --config / ServiceConfig decide), so the
+        # help states ServiceConfig's default
+        value = getattr(defaults, name)
+        if isinstance(value, tuple):
+            shown = ",".join(map(str, value))
+        else:
+            shown = (str(value).lower() if kind is bool else str(value)) or "none"
+        text = f"{knob_help(name)} (env {env_var(name)})"
+        if "default:" not in knob_help(name):  # the model's help already says which
+            text = f"{knob_help(name)} (default: {shown}; env {env_var(name)})"
+        option = typer.Option(None, *decls, help=text, show_default=False)
         params.append(
             inspect.Parameter(
                 name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=_option_type(name)

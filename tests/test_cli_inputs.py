@@ -154,3 +154,33 @@ def test_screen_records_missing_maps_in_the_ranked_table(half_mapped, tmp_path):
     table, meta = read_ranked(out)
     assert meta["maps_missing"] == ["SCEN_A"]
     assert set(table["scenario"]) == {"SCEN_A", "SCEN_B"}
+
+
+def test_version_and_short_help():
+    from riskscreen import __version__
+
+    result = run("--version")
+    assert result.exit_code == 0 and result.output.strip() == f"riskscreen {__version__}"
+    assert run("-h").exit_code == 0 and "Commands" in run("-h").output
+    assert run("build-cache", "-h").exit_code == 0
+
+
+@pytest.mark.parametrize(("command", "usage"), [
+    ("label", "riskscreen label [OPTIONS] PATHS..."),
+    ("plot-hist", "riskscreen plot-hist [OPTIONS] PATHS..."),
+    ("build-cache", "riskscreen build-cache [OPTIONS] PATHS..."),
+    ("screen", "riskscreen screen [OPTIONS] PATHS..."),
+    ("plot-track", "riskscreen plot-track [OPTIONS] RECORDING"),
+    ("report", "riskscreen report [OPTIONS] RANKED"),
+    ("export", "riskscreen export [OPTIONS] CHECKPOINT"),
+])
+def test_usage_lines_name_the_arguments_plainly(command, usage):
+    out = " ".join(run(command, "--help").output.split())
+    assert usage in out and "{" not in out.split("Usage:")[1].split("\n")[0]
+
+
+def test_serve_help_shows_the_defaults():
+    out = " ".join(runner.invoke(app, ["serve", "--help"]).output.replace("│", " ").split())
+    for text in ("(default: 8000; env RISKSCREEN_HTTP_PORT)", "(default: 50051;", "(default: 64;",
+                 "(default: 8,16,32;", "(default: true; env RISKSCREEN_WARMUP)", "(default: 127.0.0.1;"):
+        assert text in out, text

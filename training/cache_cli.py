@@ -20,6 +20,7 @@ from risk_labels.cli_common import (
 def build_cache_command(
     paths: list[Path] = typer.Argument(
         ...,
+        metavar="PATHS",
         help=RECORDING_PATHS_HELP,
         show_default=False,
     ),

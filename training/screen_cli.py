@@ -35,7 +35,8 @@ def _split_names(split: Path | None, val_fraction: float | None, split_seed: int
 
 
 def screen_command(
-    paths: list[Path] = typer.Argument(..., help=RECORDING_PATHS_HELP, show_default=False),
+    paths: list[Path] = typer.Argument(..., help=RECORDING_PATHS_HELP, show_default=False,
+                                       metavar="PATHS"),
     model: Path = typer.Option(DEFAULT_MODEL, "--model", "-m", help="Exported ONNX model (default: the "
                                "bundled one)."),
     out: Path = typer.Option(Path("out/ranked.parquet"), "--out", "-o", help="Ranked table (Parquet)."),
@@ -134,7 +135,8 @@ def screen_command(
 
 
 def report_command(
-    ranked: Path = typer.Argument(..., help="Table written by `riskscreen screen`.", show_default=False),
+    ranked: Path = typer.Argument(..., help="Table written by `riskscreen screen`.", show_default=False,
+                                  metavar="RANKED"),
     out: Path = typer.Option(Path("out/report"), "--out", "-o", help="Report folder."),
     model: Path | None = typer.Option(None, "--model", "-m", help="ONNX model, for the example-window "
                                       "figure (with --cache-dir)."),

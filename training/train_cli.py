@@ -198,7 +198,8 @@ def evaluate_command(
 
 
 def export_command(
-    checkpoint: Path = typer.Argument(..., help="A training checkpoint (.pt), e.g. runs/train/best.pt."),
+    checkpoint: Path = typer.Argument(..., help="A training checkpoint (.pt), e.g. runs/train/best.pt.",
+                                      metavar="CHECKPOINT"),
     out: Path = typer.Option(..., "--out", "-o", help="ONNX file to write (a model card goes next to it)."),
 ) -> None:
     """Export a checkpoint to ONNX (dynamo exporter, dynamic batch/agent/polyline axes) + model card."""
