@@ -148,7 +148,8 @@ def plot_track(
 
 
 def _hist_values(paths: list[Path], cfg, workers: int):
-    """(1/TTC, risk) over the agent-frames of label Parquet files or of recordings labelled now."""
+    """(1/TTC, risk, what the data is) over the agent-frames of label Parquet files or of
+    recordings labelled now."""
     import numpy as np
     import pyarrow.parquet as pq
 
@@ -181,7 +182,12 @@ def _hist_values(paths: list[Path], cfg, workers: int):
             table = pq.read_table(out)
             ttc.append(table.column("ttc").to_numpy())
             risk.append(table.column("risk").to_numpy())
-    return inverse_ttc(np.concatenate(ttc)), np.concatenate(risk)
+    sources = [p.name for p in parquet]
+    if recordings:
+        scenarios = sorted({f.parent.name for f in files})
+        sources.append(f"{len(files)} recording file{'s' if len(files) != 1 else ''} "
+                       f"({', '.join(scenarios[:3])}{', ...' if len(scenarios) > 3 else ''})")
+    return inverse_ttc(np.concatenate(ttc)), np.concatenate(risk), "; ".join(sources)
 
 
 def plot_hist(
@@ -197,13 +203,13 @@ def plot_hist(
     workers: int = typer.Option(
         1, "--workers", "-j", min=1, help="Worker processes when labelling recordings."
     ),
-    title: str = typer.Option("", "--title", help="Figure title."),
+    title: str = typer.Option("", "--title", help="Figure title (default: what is plotted, and from what)."),
 ) -> None:
     """Histograms of 1/TTC and integrated risk over many agent-frames, and their statistics."""
     from risk_labels.plots import STATS_HEADER, distribution_stats, plot_histograms
 
     cfg = _config(config, overrides)
-    inv_ttc, risk = _hist_values(paths, cfg, workers)
+    inv_ttc, risk, sources = _hist_values(paths, cfg, workers)
     typer.echo(STATS_HEADER)
     typer.echo(distribution_stats(inv_ttc).row("1/TTC (1/s)"))
     typer.echo(distribution_stats(risk).row("integrated risk"))
@@ -211,6 +217,9 @@ def plot_hist(
         f"{inv_ttc.size:,} agent-frames. TTC beyond the {cfg.ssm.ttc_horizon_s:g} s horizon "
         "(ssm.ttc_horizon_s) counts as no collision course: 1/TTC = 0."
     )
+    from risk_labels.plots import DEFAULT_HIST_TITLE
+
+    title = title or f"{DEFAULT_HIST_TITLE}: {sources}"
     plot_histograms(inv_ttc, risk, out, title=title, note=note)
     typer.echo(f"wrote {out}")
 

@@ -125,6 +125,16 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+def config_hash(cfg: Any) -> str:
+    """Short stable hash of a config dataclass (JSON of its fields, sorted keys): the identity a
+    label table or a cache shard records of the config that produced it."""
+    import hashlib
+    import json
+
+    text = json.dumps(config_to_dict(cfg), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 # --------------------------------------------------------------------------------------------
 # The risk-label stage's config. Section owners: drf/cost/grid -> integrated risk, podar -> PODAR,
 # ssm -> surrogate safety measures. Units in the comments; values justified in docs/RISK_MODEL.md.

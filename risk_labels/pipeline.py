@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from risk_labels.config import RiskLabelConfig
+from risk_labels.config import RiskLabelConfig, config_hash, config_to_dict
 from risk_labels.recordings import _load_file, find_recording_files, recording_name, states_at_frames
 from risk_labels.types import AgentStates, Recording
 
@@ -52,8 +52,10 @@ def _lazy(module: str, function: str, section: str | None) -> Kernel:
 # Kernels are module-level picklable objects only when referenced by name; `_lazy` closures are
 # rebuilt in every worker from this table, so it holds names, not functions.
 _DEFAULT_SPECS: dict[str, tuple[str, str, str | None, str, bool, str]] = {
-    "risk": ("integrated", "integrated_risk", None, "1", True, "integrated DRF x dynamic cost risk"),
-    "podar": ("podar", "podar", "podar", "1", False, "PODAR, max over objects"),
+    # risk: sum of DRF (1) x cost (1) x dA, an area; PODAR: 0.1 x the attenuated collision energy
+    # 0.5 (m_e s_e + m_o s_o) v'^2 in kJ (tonnes, m/s), so 1 stands for 10 kJ
+    "risk": ("integrated", "integrated_risk", None, "m^2", True, "integrated DRF x dynamic cost risk"),
+    "podar": ("podar", "podar", "podar", "10 kJ", False, "PODAR, max over objects"),
     "ttc": ("ssm", "ttc", "ssm", "s", False, "2D box time to collision, min over others (inf: none)"),
     "thw": ("ssm", "thw", "ssm", "s", False, "time headway to the nearest leader (inf: none)"),
     "drac": ("ssm", "drac", "ssm", "m/s^2", False, "2D deceleration rate to avoid a crash, max over others"),
@@ -62,6 +64,12 @@ _DEFAULT_SPECS: dict[str, tuple[str, str, str | None, str, bool, str]] = {
 
 METRIC_NAMES: tuple[str, ...] = tuple(_DEFAULT_SPECS)
 """All label columns, in their canonical (output) order."""
+
+METRIC_UNITS: dict[str, str] = {name: spec[3] for name, spec in _DEFAULT_SPECS.items()}
+"""Unit of each label column (plots and the label table's metadata use these)."""
+
+METADATA_KEY = b"riskscreen.labels"
+"""Parquet schema metadata key of a label table (JSON, see `label_metadata`)."""
 
 
 def default_registry() -> dict[str, Metric]:
@@ -174,7 +182,35 @@ def label_to_table(rec: Recording, labels: dict[str, np.ndarray]):
     return pa.table(columns)
 
 
-def table_schema(metrics: Sequence[str]):
+def label_metadata(cfg: RiskLabelConfig, metrics: Sequence[str],
+                   registry: dict[str, Metric] | None = None) -> dict:
+    """What produced a label table: riskscreen version, the RiskLabelConfig (and its hash, the one
+    build-cache shards record as `risk_config_hash`), the metrics with their units."""
+    from riskscreen import __version__
+
+    reg = registry or default_registry()
+    return {
+        "version": __version__,
+        "risk_config_hash": config_hash(cfg),
+        "risk_config": config_to_dict(cfg),
+        "metrics": list(metrics),
+        "units": {m: reg[m].unit for m in metrics if m in reg},
+    }
+
+
+def read_label_metadata(path: str | Path) -> dict:
+    """The `label_metadata` stored in a label Parquet ({} for a table written without it)."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    raw = (pq.read_schema(path).metadata or {}).get(METADATA_KEY)
+    return json.loads(raw) if raw else {}
+
+
+def table_schema(metrics: Sequence[str], metadata: dict | None = None):
+    import json
+
     import pyarrow as pa
 
     fields = [
@@ -182,7 +218,8 @@ def table_schema(metrics: Sequence[str]):
         pa.field("track_id", pa.int64()),
         pa.field("frame_id", pa.int64()),
     ]
-    return pa.schema(fields + [pa.field(m, pa.float64()) for m in metrics])
+    meta = None if metadata is None else {METADATA_KEY: json.dumps(metadata, sort_keys=True).encode()}
+    return pa.schema(fields + [pa.field(m, pa.float64()) for m in metrics], metadata=meta)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -301,14 +338,15 @@ def label_files(
     """Label `files` into one Parquet (or CSV) file, written incrementally and atomically.
 
     The output appears only when every file succeeded (written to a temp file, then renamed).
-    `registry=None` uses the production kernels (resolved inside each worker).
+    `registry=None` uses the production kernels (resolved inside each worker). A Parquet output
+    carries `label_metadata` in its schema metadata (CSV has no place for it).
     """
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
 
     cfg = cfg or RiskLabelConfig()
     names = parse_metrics(list(metrics), registry)
-    schema = table_schema(names)
+    schema = table_schema(names, None if csv else label_metadata(cfg, names, registry))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=out.name + ".", suffix=".part", dir=out.parent)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from risk_labels.pipeline import METRIC_UNITS
 from risk_labels.types import Recording
 
 
@@ -83,6 +84,11 @@ def track_frames(rec, track_id: int, first_frame: int | None = None,
     return a, t_idx
 
 
+RISK_AXIS = f"integrated risk ({METRIC_UNITS['risk']})"
+PODAR_AXIS = f"PODAR ({METRIC_UNITS['podar']})"
+DEFAULT_HIST_TITLE = "1/TTC and integrated risk per agent-frame"
+
+
 def plot_track(
     rec: Recording,
     labels: dict[str, np.ndarray],
@@ -105,13 +111,13 @@ def plot_track(
     time_s = (rec.frame_ids[t_idx] - rec.frame_ids[t_idx[0]]) * rec.dt
     panels = [("speed", np.hypot(rec.vx[a, t_idx], rec.vy[a, t_idx]), "speed (m/s)")]
     if "risk" in labels:
-        panels.append(("risk", labels["risk"][a, t_idx], "integrated risk"))
+        panels.append(("risk", labels["risk"][a, t_idx], RISK_AXIS))
     if "podar" in labels:
-        panels.append(("podar", labels["podar"][a, t_idx], "PODAR"))
+        panels.append(("podar", labels["podar"][a, t_idx], PODAR_AXIS))
     if "ttc" in labels:
         panels.append(("1/TTC", inverse_ttc(labels["ttc"][a, t_idx]), "1/TTC (1/s)"))
     if "drac" in labels:
-        panels.append(("DRAC", labels["drac"][a, t_idx], "DRAC (m/s²)"))
+        panels.append(("DRAC", labels["drac"][a, t_idx], f"DRAC ({METRIC_UNITS['drac']})"))
     fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(8, 1.7 * len(panels) + 0.8))
     axes = np.atleast_1d(axes)
     colours = ["0.3", "tab:red", "tab:purple", "tab:blue", "tab:orange"]
@@ -145,7 +151,7 @@ def plot_histograms(
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, values, name, colour in (
         (axes[0], inv_ttc, "1/TTC (1/s)", "tab:blue"),
-        (axes[1], risk, "integrated risk", "tab:red"),
+        (axes[1], risk, RISK_AXIS, "tab:red"),
     ):
         v = np.asarray(values, dtype=np.float64)
         v = v[np.isfinite(v)]
@@ -168,7 +174,7 @@ def plot_histograms(
             fontsize=9,
             bbox={"boxstyle": "round", "fc": "white", "ec": "0.7"},
         )
-    fig.suptitle(title or "1/TTC is sparse (mostly 0); integrated risk is continuous", fontsize=11)
+    fig.suptitle(title or DEFAULT_HIST_TITLE, fontsize=11)
     if note:
         fig.text(0.01, 0.01, note, fontsize=8, color="0.35")
     fig.tight_layout(rect=(0, 0.04 if note else 0, 1, 1))

@@ -75,6 +75,20 @@ def test_label_writes_parquet_with_expected_rows_and_values(fake_kernels, tmp_pa
     assert f"{N_ROWS:,} rows" in result.output and "1 files" in result.output
 
 
+def test_label_parquet_records_version_and_config(fake_kernels, tmp_path):
+    from risk_labels.config import RiskLabelConfig, config_hash, load_config
+    from risk_labels.pipeline import read_label_metadata
+    from riskscreen import __version__
+
+    out = tmp_path / "labels.parquet"
+    assert run("label", FIXTURE, "--out", out, "-m", "risk,ttc", "--set", "grid.step=0.3").exit_code == 0
+    meta = read_label_metadata(out)
+    cfg = load_config(RiskLabelConfig, None, {"grid.step": 0.3})
+    assert meta["version"] == __version__ and meta["metrics"] == ["risk", "ttc"]
+    assert meta["risk_config_hash"] == config_hash(cfg) != config_hash(RiskLabelConfig())
+    assert meta["risk_config"]["grid"]["step"] == 0.3 and meta["units"] == {"risk": "1", "ttc": "s"}
+
+
 def test_csv_output_matches_parquet_and_keeps_inf(fake_kernels, tmp_path):
     assert run("label", FIXTURE, "--out", tmp_path / "a.parquet").exit_code == 0
     assert run("label", FIXTURE, "--out", tmp_path / "a.csv", "--csv").exit_code == 0
@@ -178,6 +192,28 @@ def test_plot_track_and_plot_hist_write_pngs(fake_kernels, tmp_path):
     again = run("plot-hist", labels, "--out", tmp_path / "h2.png")
     assert again.exit_code == 0
     assert again.output.splitlines()[:4] == result.output.splitlines()[:4]
+
+
+def test_plot_axes_carry_units_and_the_hist_title_names_the_data(fake_kernels, tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    import risk_labels.plots as plots
+
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
+    assert run("plot-track", FIXTURE, "--track-id", "2", "--out", tmp_path / "t.png").exit_code == 0
+    ylabels = [ax.get_ylabel() for ax in figures[-1].axes]
+    assert ylabels == ["speed (m/s)", "integrated risk (m^2)", "PODAR (10 kJ)", "1/TTC (1/s)", "DRAC (m/s^2)"]
+    titles = []
+    monkeypatch.setattr(plots, "plot_histograms", lambda *a, title="", **k: titles.append(title))
+    assert run("plot-hist", FIXTURE, "--out", tmp_path / "h.png").exit_code == 0
+    assert titles[-1] == "1/TTC and integrated risk per agent-frame: 1 recording file (fixtures)"
+    labels = tmp_path / "l.parquet"
+    assert run("label", FIXTURE, "-o", labels, "--metrics", "risk,ttc").exit_code == 0
+    assert run("plot-hist", labels, "--out", tmp_path / "h.png", "--title", "mine").exit_code == 0
+    assert titles[-1] == "mine"
+    assert run("plot-hist", labels, "--out", tmp_path / "h.png").exit_code == 0
+    assert titles[-1].endswith(": l.parquet")
 
 
 def test_console_script_labels_fixture_with_real_kernels(tmp_path):

@@ -29,7 +29,6 @@ lets the CLIs warn once per scenario (or refuse, with `--require-maps`).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -42,7 +41,7 @@ import numpy as np
 
 from model.features import POLYLINE_TYPES, FeatureConfig, Polyline, Segment
 from model.maps import find_map, load_map
-from risk_labels.config import RiskLabelConfig, config_to_dict
+from risk_labels.config import RiskLabelConfig, config_hash, config_to_dict
 from risk_labels.types import AGENT_TYPES, Recording
 from training.windows import LABEL_METRICS, Window, windows_from_recording
 
@@ -50,12 +49,6 @@ SHARD_VERSION: int = 1
 DEFAULT_CACHE_DIR = Path(".cache/windows")
 _HIST = ("x", "y", "vx", "vy", "heading")
 _FUT = ("x", "y", "vx", "vy", "psi")
-
-
-def config_hash(cfg: Any) -> str:
-    """Short stable hash of a config dataclass (JSON of its fields, sorted keys)."""
-    text = json.dumps(config_to_dict(cfg), sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def file_fingerprint(path: str | Path | None) -> dict[str, Any] | None:
