@@ -443,7 +443,7 @@ def scene_origin(x_last: np.ndarray, y_last: np.ndarray, present: np.ndarray) ->
 
 
 def _segment_arrays(seg: Segment, cfg: FeatureConfig) -> tuple[dict[str, np.ndarray], SceneFrame]:
-    n, h = seg.num_agents, cfg.history
+    n = seg.num_agents
     idx = _last_valid_index(seg.valid) if n else np.zeros(0, dtype=int)
     rows = np.arange(n)
     pose = (
@@ -498,7 +498,6 @@ def _segment_arrays(seg: Segment, cfg: FeatureConfig) -> tuple[dict[str, np.ndar
         padded_agents=0,
         padded_polylines=0,
     )
-    del h
     return arrays, frame
 
 

@@ -66,20 +66,3 @@ def synthetic_features(
         "map_attr": (mattr * mm).astype(np.float32),
         "map_mask": map_mask,
     }
-
-
-def synthetic_targets(
-    features: dict[str, np.ndarray], future_steps: int = 30, seed: int = 0
-) -> dict[str, np.ndarray]:
-    """Constant-velocity-like futures in each agent's frame plus a smooth risk target."""
-    rng = np.random.default_rng(seed + 1)
-    v = features["agent_hist"][:, :, -1, 2:4]  # [B, N, 2]
-    t = np.arange(1, future_steps + 1) * 0.1
-    traj = v[:, :, None, :] * t[None, None, :, None] + rng.normal(0, 0.05, v.shape[:2] + (future_steps, 2))
-    valid = np.repeat(features["agent_mask"][..., None], future_steps, -1)
-    risk = np.abs(np.sin(t[None, None] + np.linalg.norm(v, axis=-1, keepdims=True) / 5.0)) * valid
-    return {
-        "target_traj": (traj * valid[..., None]).astype(np.float32),
-        "target_valid": valid,
-        "target_risk": risk.astype(np.float32),
-    }
