@@ -3,7 +3,7 @@
 Labels every frame of one recording in batches of whole frames (as risk_labels.pipeline does)
 and prints agent-frames per second per metric (median of several runs), plus the speed-up of
 the vectorised kernels over their loop references measured on a slice of the same frames
-(medians too).
+(medians too) and how many of that slice's values equal the reference's.
 
     python bench/bench_baselines.py [PATH] [--repeats 3] [--reference-frames 20]
 """
@@ -74,8 +74,11 @@ def main() -> None:
         total_time += t_fast
         t_fast_slice = median_seconds(fast, args.repeats, ref_states, section)
         t_ref_slice = median_seconds(ref, args.repeats, ref_states, section)
+        got, want = fast(ref_states, section), ref(ref_states, section)
+        same = int(np.sum(np.isclose(got, want, rtol=1e-9, atol=1e-12) | (got == want)))
         print(f"{name:6s} {n_total / t_fast:10.0f} agent-frames/s   "
-              f"speed-up over reference {t_ref_slice / t_fast_slice:7.1f}x ({ref_states.n} agent-frames)")
+              f"speed-up over reference {t_ref_slice / t_fast_slice:7.1f}x ({ref_states.n} agent-frames, "
+              f"{same} equal to the reference to 1e-9)")
     print(f"all five {n_total / total_time:10.0f} agent-frames/s on one core; "
           f"3.9M agent-frames -> {3.9e6 / (n_total / total_time) / 60:.1f} core-minutes")
 
