@@ -3,7 +3,7 @@
 Labels every frame of one recording in batches of whole frames (as risk_labels.pipeline does)
 and prints agent-frames per second per metric (median of several runs), plus the speed-up of
 the vectorised kernels over their loop references measured on a slice of the same frames
-(medians too).
+(medians too) and how many of that slice's values equal the reference's.
 
     python bench/bench_baselines.py [PATH] [--repeats 3] [--reference-frames 20]
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from risk_labels import podar as podar_mod
-from risk_labels import ssm
+from risk_labels import reference, ssm
 from risk_labels.config import RiskLabelConfig
 from risk_labels.pipeline import frame_batches
 from risk_labels.recordings import load_recording, states_at_frames
@@ -59,11 +59,11 @@ def main() -> None:
     print(f"{rec.name}: {n_total} agent-frames, {rec.num_frames} frames, "
           f"agents per frame mean {sizes.mean():.1f} max {sizes.max()}")
     kernels = {
-        "ttc": (ssm.ttc, ssm.ttc_reference, cfg.ssm),
-        "thw": (ssm.thw, ssm.thw_reference, cfg.ssm),
-        "drac": (ssm.drac, ssm.drac_reference, cfg.ssm),
-        "pet": (ssm.pet_predicted, ssm.pet_reference, cfg.ssm),
-        "podar": (podar_mod.podar, podar_mod.podar_reference, cfg.podar),
+        "ttc": (ssm.ttc, reference.ttc_reference, cfg.ssm),
+        "thw": (ssm.thw, reference.thw_reference, cfg.ssm),
+        "drac": (ssm.drac, reference.drac_reference, cfg.ssm),
+        "pet": (ssm.pet_predicted, reference.pet_reference, cfg.ssm),
+        "podar": (podar_mod.podar, reference.podar_reference, cfg.podar),
     }
     # a slice of busy frames for the reference comparison
     busy = np.argsort(-sizes, kind="stable")[: args.reference_frames]
@@ -74,8 +74,11 @@ def main() -> None:
         total_time += t_fast
         t_fast_slice = median_seconds(fast, args.repeats, ref_states, section)
         t_ref_slice = median_seconds(ref, args.repeats, ref_states, section)
+        got, want = fast(ref_states, section), ref(ref_states, section)
+        same = int(np.sum(np.isclose(got, want, rtol=1e-9, atol=1e-12) | (got == want)))
         print(f"{name:6s} {n_total / t_fast:10.0f} agent-frames/s   "
-              f"speed-up over reference {t_ref_slice / t_fast_slice:7.1f}x ({ref_states.n} agent-frames)")
+              f"speed-up over reference {t_ref_slice / t_fast_slice:7.1f}x ({ref_states.n} agent-frames, "
+              f"{same} equal to the reference to 1e-9)")
     print(f"all five {n_total / total_time:10.0f} agent-frames/s on one core; "
           f"3.9M agent-frames -> {3.9e6 / (n_total / total_time) / 60:.1f} core-minutes")
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -12,7 +11,7 @@ from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, load_stage_config
 
 METRICS_HELP = (
     "Comma-separated metrics: risk (integrated DRF x dynamic cost), podar, ttc (s), thw (s), "
-    "drac (m/s^2), pet (predicted PET, s)."
+    "drac (2D DRAC, m/s^2), pet (predicted PET, s)."
 )
 CONFIG_HELP = "TOML file overriding RiskLabelConfig defaults (sections drf, cost, grid, podar, ssm)."
 SET_HELP = "Override one config value, e.g. --set grid.step=0.2 --set podar.horizon_s=3 (repeatable)."
@@ -50,6 +49,7 @@ def _files(paths: list[Path]):
 def label(
     paths: list[Path] = typer.Argument(
         ...,
+        metavar="PATHS",
         help=RECORDING_PATHS_HELP,
         show_default=False,
     ),
@@ -74,29 +74,21 @@ def label(
     ),
 ) -> None:
     """Label every agent at every frame with physics risk and surrogate safety measures."""
-    from tqdm import tqdm
-
     from risk_labels.pipeline import label_files
+    from risk_labels.progress import progress as progress_bar
     from risk_labels.recordings import RecordingError
 
     cfg = _config(config, overrides)
     names = _metrics(metrics)
     files = _files(paths)
     started = time.perf_counter()
-    bar = tqdm(
-        total=None,
-        unit=" agent-frames",
-        unit_scale=True,
-        desc="labelling",
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
-    done = {"files": 0}
+    bar = progress_bar(total=len(files), unit="files", desc="labelling")
+    done = {"rows": 0}
 
     def progress(result) -> None:
-        done["files"] += 1
-        bar.update(result.agent_frames)
-        bar.set_postfix_str(f"files {done['files']}/{len(files)}")
+        done["rows"] += result.agent_frames
+        bar.update(1)
+        bar.set_postfix_str(f"{done['rows']:,} agent-frames")
 
     try:
         summary = label_files(
@@ -119,7 +111,8 @@ def label(
 
 
 def plot_track(
-    recording: Path = typer.Argument(..., help="One recording file (csv / csv.gz).", show_default=False),
+    recording: Path = typer.Argument(..., help="One recording file (csv / csv.gz).", show_default=False,
+                                     metavar="RECORDING"),
     track_id: int = typer.Option(..., "--track-id", "-t", help="track_id of the agent to draw."),
     out: Path = typer.Option(Path("track.png"), "--out", "-o", help="PNG to write."),
     first_frame: int | None = typer.Option(None, "--first-frame", help="Start the plot at this frame_id."),
@@ -132,9 +125,13 @@ def plot_track(
     from risk_labels.pipeline import label_recording
     from risk_labels.plots import plot_track as draw
     from risk_labels.plots import track_frames
-    from risk_labels.recordings import RecordingError, load_recording
+    from risk_labels.recordings import RecordingError, find_recording_files, load_recording
 
     cfg = _config(config, overrides)
+    if recording.is_dir():
+        found = find_recording_files(recording)
+        hint = f", e.g. {found[0]}" if found else " (this one holds no .csv / .csv.gz recordings)"
+        raise fail(f"{recording} is a folder: plot-track draws one recording file; pass a file{hint}")
     if not recording.is_file():
         raise fail(f"{recording}: no such file")
     try:
@@ -151,7 +148,8 @@ def plot_track(
 
 
 def _hist_values(paths: list[Path], cfg, workers: int):
-    """(1/TTC, risk) over the agent-frames of label Parquet files or of recordings labelled now."""
+    """(1/TTC, risk, what the data is) over the agent-frames of label Parquet files or of
+    recordings labelled now."""
     import numpy as np
     import pyarrow.parquet as pq
 
@@ -184,12 +182,18 @@ def _hist_values(paths: list[Path], cfg, workers: int):
             table = pq.read_table(out)
             ttc.append(table.column("ttc").to_numpy())
             risk.append(table.column("risk").to_numpy())
-    return inverse_ttc(np.concatenate(ttc)), np.concatenate(risk)
+    sources = [p.name for p in parquet]
+    if recordings:
+        scenarios = sorted({f.parent.name for f in files})
+        sources.append(f"{len(files)} recording file{'s' if len(files) != 1 else ''} "
+                       f"({', '.join(scenarios[:3])}{', ...' if len(scenarios) > 3 else ''})")
+    return inverse_ttc(np.concatenate(ttc)), np.concatenate(risk), "; ".join(sources)
 
 
 def plot_hist(
     paths: list[Path] = typer.Argument(
         ...,
+        metavar="PATHS",
         help="Recording files/folders to label, or label .parquet files written by `riskscreen label`.",
         show_default=False,
     ),
@@ -199,13 +203,13 @@ def plot_hist(
     workers: int = typer.Option(
         1, "--workers", "-j", min=1, help="Worker processes when labelling recordings."
     ),
-    title: str = typer.Option("", "--title", help="Figure title."),
+    title: str = typer.Option("", "--title", help="Figure title (default: what is plotted, and from what)."),
 ) -> None:
     """Histograms of 1/TTC and integrated risk over many agent-frames, and their statistics."""
     from risk_labels.plots import STATS_HEADER, distribution_stats, plot_histograms
 
     cfg = _config(config, overrides)
-    inv_ttc, risk = _hist_values(paths, cfg, workers)
+    inv_ttc, risk, sources = _hist_values(paths, cfg, workers)
     typer.echo(STATS_HEADER)
     typer.echo(distribution_stats(inv_ttc).row("1/TTC (1/s)"))
     typer.echo(distribution_stats(risk).row("integrated risk"))
@@ -213,6 +217,9 @@ def plot_hist(
         f"{inv_ttc.size:,} agent-frames. TTC beyond the {cfg.ssm.ttc_horizon_s:g} s horizon "
         "(ssm.ttc_horizon_s) counts as no collision course: 1/TTC = 0."
     )
+    from risk_labels.plots import DEFAULT_HIST_TITLE
+
+    title = title or f"{DEFAULT_HIST_TITLE}: {sources}"
     plot_histograms(inv_ttc, risk, out, title=title, note=note)
     typer.echo(f"wrote {out}")
 
@@ -222,8 +229,9 @@ LABEL_HELP = (
     "One output row per (recording, track_id, frame_id), where recording is "
     '"<scenario folder>/<file stem>", e.g. DR_USA_Roundabout_FT/vehicle_tracks_003 '
     '(case files: ".../case_<id>"). Rows are sorted by recording, track_id, frame_id, whatever --workers.\n\n'
-    "Columns: risk (integrated DRF x dynamic cost, >= 0), podar (>= 0), ttc, thw and pet in seconds "
-    "with inf for none, drac in m/s^2 (0 when nothing closes in).\n\n"
+    "Columns: risk (integrated DRF x dynamic cost, >= 0), podar (negative when every other agent moves "
+    "away), ttc, thw and pet in seconds with inf for none, drac in m/s^2 (2D DRAC, 0 off a collision "
+    "course).\n\n"
     "Malformed rows stop the run with the file, line and column (exit code 2) unless --skip-bad-rows."
 )
 HIST_HELP = (

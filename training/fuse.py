@@ -21,13 +21,12 @@ from model.fusion import METADATA_KEY, Combiner, fit_combiner
 def fusion_rows(model_path: str | Path, windows: Sequence, batch_size: int = 32,
                 progress: bool = True) -> tuple[list[dict[str, float]], np.ndarray]:
     """(feature rows, labels) of `windows` under the model at `model_path` (rejected windows skipped)."""
-    from tqdm import tqdm
-
+    from risk_labels.progress import progress as progress_bar
     from training.screen import OnnxScreener, ScreenConfig, _batches
 
     scorer = OnnxScreener(model_path, ScreenConfig(batch_size=batch_size))
     rows, labels = [], []
-    with tqdm(total=len(windows), desc="fuse", unit="window", disable=not progress) as bar:
+    with progress_bar(total=len(windows), desc="fuse", unit="window", disable=not progress) as bar:
         for batch in _batches(windows, batch_size):
             try:
                 results = scorer.results([w.segment for w in batch])

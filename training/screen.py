@@ -276,6 +276,12 @@ def window_shards(paths: Sequence[str | Path], cache_dir: str | Path, feature_cf
     files = sorted(set(files))
     if not files:
         raise FileNotFoundError(f"no recording files under {', '.join(str(p) for p in paths)}")
+    owner: dict[Path, Path] = {}
+    for f in files:  # two files may not share one shard (same <scenario>/<stem> in two folders)
+        shard = shard_path(cache_dir, f)
+        if shard in owner:
+            raise ValueError(f"{owner[shard]} and {f} would both be cached as {shard.name}")
+        owner[shard] = f
     want = config_hash(feature_cfg)
     ready: dict[Path, tuple[Path, int]] = {}
     for f in files:
@@ -405,10 +411,10 @@ def screen_stream(shards: Sequence[tuple[Path, int]], job: ScreenJob, progress: 
     """
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from tqdm import tqdm
+    from risk_labels.progress import progress as progress_bar
 
     total = sum(n for _, n in shards)
-    with tqdm(total=total, desc="screen", unit="window", disable=not progress) as bar:
+    with progress_bar(total=total, desc="screen", unit="window", disable=not progress) as bar:
         if job.cfg.workers <= 1 or len(shards) <= 1:
             _init_worker(job)
             for shard, n in shards:
@@ -543,8 +549,11 @@ def read_ranked(path: str | Path) -> tuple[Any, dict[str, Any]]:
 
 
 def screen_metadata(model: OnnxScreener, extra: dict[str, OnnxScreener], cfg: ScreenConfig,
-                    paths: Sequence[str | Path], overlap: Sequence[str] = ()) -> dict[str, Any]:
-    """What produced the table (stored in the Parquet schema metadata, read by the report)."""
+                    paths: Sequence[str | Path], overlap: Sequence[str] = (),
+                    maps_missing: Sequence[str] = ()) -> dict[str, Any]:
+    """What produced the table (stored in the Parquet schema metadata, read by the report);
+    `overlap`: screened files that were training recordings; `maps_missing`: scenarios whose
+    windows were cut without a map."""
 
     from model.checksum import sha256_file
 
@@ -563,4 +572,5 @@ def screen_metadata(model: OnnxScreener, extra: dict[str, OnnxScreener], cfg: Sc
         **{name: ident(m) for name, m in extra.items()},
         "inputs": [str(p) for p in paths],
         "screened_training_recordings": list(overlap),
+        "maps_missing": sorted(maps_missing),
     }

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import typer
 
-from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, require_inputs
+from risk_labels.cli_common import RECORDING_PATHS_HELP, REQUIRE_MAPS_HELP, check_maps, fail, require_inputs
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "model" / "bundled" / "riskscreen-small.onnx"
 
@@ -35,7 +35,8 @@ def _split_names(split: Path | None, val_fraction: float | None, split_seed: int
 
 
 def screen_command(
-    paths: list[Path] = typer.Argument(..., help=RECORDING_PATHS_HELP, show_default=False),
+    paths: list[Path] = typer.Argument(..., help=RECORDING_PATHS_HELP, show_default=False,
+                                       metavar="PATHS"),
     model: Path = typer.Option(DEFAULT_MODEL, "--model", "-m", help="Exported ONNX model (default: the "
                                "bundled one)."),
     out: Path = typer.Option(Path("out/ranked.parquet"), "--out", "-o", help="Ranked table (Parquet)."),
@@ -66,10 +67,11 @@ def screen_command(
     threads: int = typer.Option(1, "--threads", min=1, help="onnxruntime intra-op threads per process."),
     report: Path | None = typer.Option(None, "--report", help="Also write `riskscreen report` into this "
                                        "folder (with the example figure, from --model and --cache-dir)."),
+    require_maps: bool = typer.Option(False, "--require-maps", help=REQUIRE_MAPS_HELP),
 ) -> None:
     """Rank windows by predicted risk (see SCREEN_HELP)."""
     from risk_labels.recordings import find_recording_files, recording_name
-    from training.cache import recording_file
+    from training.cache import maps_missing_in_shards, recording_file, scenarios_without_map
     from training.screen import OnnxScreener, ScreenConfig, ScreenJob, window_shards
 
     try:
@@ -105,13 +107,15 @@ def screen_command(
                     f"training recordings (e.g. {overlap[0]}): their scores are not a fair evaluation",
                     err=True, fg="yellow")
     try:
+        check_maps(scenarios_without_map(files, maps), require_maps)
         shards = window_shards(files, cache_dir, scorer.feature_cfg, maps_dir=maps, labels_table=labels,
                                workers=workers)
     except (FileNotFoundError, ValueError) as exc:
         raise fail(str(exc)) from None
     job = ScreenJob(model=str(model), extra={k: str(v) for k, v in extra_paths.items()}, cfg=cfg,
                     keep=None if keep_names is None else frozenset(keep_names))
-    n, pos, rejected, nan_scores = _stream_to_table(shards, job, out, scorer, extra, paths, overlap)
+    no_map = maps_missing_in_shards(s for s, _ in shards)
+    n, pos, rejected, nan_scores = _stream_to_table(shards, job, out, scorer, extra, paths, overlap, no_map)
     if rejected:
         typer.secho(f"Warning: {rejected} windows rejected by the feature builder (scored NaN, ranked last "
                     "by the report)", err=True, fg="yellow")
@@ -123,7 +127,8 @@ def screen_command(
         report_command(out, report, model=model, cache_dir=cache_dir)
 
 
-def _stream_to_table(shards, job, out: Path, scorer, extra, paths, overlap) -> tuple[int, int, int, int]:
+def _stream_to_table(shards, job, out: Path, scorer, extra, paths, overlap,
+                     maps_missing) -> tuple[int, int, int, int]:
     """Score every shard (in job.cfg.workers processes), append the rows as they come, then rank.
 
     Returns (windows, positives, rejected windows, NaN scores); fails with exit 2 and no output
@@ -148,12 +153,13 @@ def _stream_to_table(shards, job, out: Path, scorer, extra, paths, overlap) -> t
     if n == 0:
         writer.abort()
         raise fail("no windows: the recordings are shorter than history + future frames")
-    writer.finish(screen_metadata(scorer, extra, job.cfg, paths, overlap))
+    writer.finish(screen_metadata(scorer, extra, job.cfg, paths, overlap, maps_missing))
     return n, pos, rejected, nan_scores - rejected
 
 
 def report_command(
-    ranked: Path = typer.Argument(..., help="Table written by `riskscreen screen`.", show_default=False),
+    ranked: Path = typer.Argument(..., help="Table written by `riskscreen screen`.", show_default=False,
+                                  metavar="RANKED"),
     out: Path = typer.Option(Path("out/report"), "--out", "-o", help="Report folder."),
     model: Path | None = typer.Option(None, "--model", "-m", help="ONNX model, for the example-window "
                                       "figure (with --cache-dir)."),

@@ -219,7 +219,8 @@ def evaluate_command(
 
 
 def export_command(
-    checkpoint: Path = typer.Argument(..., help="A training checkpoint (.pt), e.g. runs/train/best.pt."),
+    checkpoint: Path = typer.Argument(..., help="A training checkpoint (.pt), e.g. runs/train/best.pt.",
+                                      metavar="CHECKPOINT"),
     out: Path = typer.Option(..., "--out", "-o", help="ONNX file to write (a model card goes next to it)."),
     fit_split: Path | None = typer.Option(
         None, "--fit-split", help="split.json of the run: fit the fused scenario score on its 'dev' "
