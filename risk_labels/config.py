@@ -143,18 +143,23 @@ def config_hash(cfg: Any) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class DRFConfig:
-    """Improved Driver Risk Field (Kolekar et al. 2020, design section 3); see docs/RISK_MODEL.md."""
+    """Improved Driver Risk Field (Kolekar et al. 2020, design section 3); see docs/RISK_MODEL.md.
 
-    H0: float = 1.0  # field height for 0 < s <= s_min (dimensionless)
-    s_min: float = 1.0  # m, distance ahead of the bumper below which the height is flat
-    d_s: float = 3.0  # s, look-ahead time gain: s_max = d_s * v_tilde^gamma_s (m when gamma_s = 1)
-    gamma_s: float = 1.0  # exponent of the look-ahead law (1 = constant look-ahead time)
-    v0: float = 2.0  # m/s, softplus speed floor (a stopped car still looks d_s * v0 = 6 m ahead)
-    k: float = 2.0  # s/m, softplus sharpness
-    beta_w: float = 0.05  # m/m, field width growth with distance
-    w0: float = 1.0  # m, field width (sigma) at the bumper
-    k_in: float = 0.3  # 1/rad, width growth with |steer| * s on the inside of the turn
-    k_out: float = 1.4  # 1/rad, width growth with |steer| * s on the outside of the turn
+    The defaults are calibrated against FLUID conflicts on training files only
+    (`bench/calibrate_risk.py`, docs/RISK_MODEL.md); the paper's starting constants are
+    `configs/risk_paper.toml`.
+    """
+
+    H0: float = 1.0  # field height for 0 < s <= s_min (dimensionless; a pure scale)
+    s_min: float = 1.545  # m, distance ahead of the bumper below which the height is flat (paper 1)
+    d_s: float = 5.467  # look-ahead gain: s_max = d_s * v_tilde^gamma_s, m with v in m/s (paper 3)
+    gamma_s: float = 0.6518  # exponent of the look-ahead law (paper 1 = constant look-ahead time)
+    v0: float = 1.502  # m/s, softplus speed floor (paper 2)
+    k: float = 0.5  # s/m, softplus sharpness (paper 2)
+    beta_w: float = 0.006168  # m/m, field width growth with distance (paper 0.05)
+    w0: float = 0.9142  # m, field width (sigma) at the bumper (paper 1)
+    k_in: float = 0.3877  # 1/rad, width growth with |steer| * s on the inside of the turn (paper 0.3)
+    k_out: float = 0.288  # 1/rad, width growth with |steer| * s on the outside of the turn (paper 1.4)
     wheelbase: float = 2.7  # m, for the steering angle delta = atan(kappa * wheelbase)
     kappa_max: float = 0.2  # 1/m, clip of the path curvature (5 m turning radius)
     curvature_min_travel: float = 2.0  # m, heading change is measured over at least this distance
@@ -177,13 +182,14 @@ class DRFConfig:
 
 @dataclasses.dataclass(frozen=True)
 class CostConfig:
-    """Dynamic cost of obstacles (design section 3); see docs/RISK_MODEL.md."""
+    """Dynamic cost of obstacles (design section 3); see docs/RISK_MODEL.md. Calibrated defaults
+    (the paper's starting constants in comments and in `configs/risk_paper.toml`)."""
 
     C_base: float = 1.0  # cost of any obstacle, whatever its motion (dimensionless)
-    w_b: float = 1.0  # weight of the base term
-    w_a: float = 0.1  # weight of ln(1 + 0.5 M |v_j|^2) (kinetic energy of the obstacle, J)
-    w_r: float = 0.5  # weight of ln(1 + 0.25 M |v_j - v_i|^2) (relative kinetic energy, J)
-    sigma_c: float = 1.0  # m, Gaussian diffusion of the obstacle cost beyond its box
+    w_b: float = 3.0  # weight of the base term (paper 1)
+    w_a: float = 0.0  # weight of ln(1 + 0.5 M |v_j|^2) (kinetic energy of the obstacle, J) (paper 0.1)
+    w_r: float = 0.25  # weight of ln(1 + 0.25 M |v_j - v_i|^2) (relative kinetic energy, J) (paper 0.5)
+    sigma_c: float = 0.6354  # m, Gaussian diffusion of the obstacle cost beyond its box (paper 1)
     support_sigmas: float = 4.0  # cost is 0 beyond this many sigma_c from the box (exp(-8) = 3e-4)
     aggregation: str = "sum"  # R_i over obstacles: "sum" of C_ij I_ij (the design) or their "max"
     masses_kg: dict[str, float] = dataclasses.field(

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from risk_labels.config import ConfigError, CostConfig, DRFConfig, load_config
+from risk_labels.config import ConfigError, CostConfig, DRFConfig, RiskLabelConfig, load_config
 from risk_labels.cost import diffusion_weight, masses_of, obstacle_cost, point_box_distance
 from risk_labels.drf import (
     arc_coordinates,
@@ -16,7 +18,22 @@ from risk_labels.drf import (
     softplus_speed,
 )
 
-CFG = DRFConfig()
+PAPER = load_config(RiskLabelConfig, Path(__file__).resolve().parents[1] / "configs" / "risk_paper.toml")
+CFG = PAPER.drf  # the golden values below are derived by hand from the paper's constants
+PAPER_COST = PAPER.cost
+
+
+def test_calibrated_defaults_differ_from_the_paper_only_in_the_searched_constants():
+    """configs/risk_paper.toml keeps the paper-literal constants; the code's defaults are the
+    calibrated ones (bench/calibrate_risk.py): only the searched constants move."""
+    searched = {"s_min", "d_s", "gamma_s", "v0", "k", "beta_w", "w0", "k_in", "k_out"}
+    default = DRFConfig()
+    moved = {f for f in searched | {"H0", "wheelbase", "kappa_max", "width_sigmas"}
+             if getattr(default, f) != getattr(CFG, f)}
+    assert moved == searched
+    calibrated = CostConfig()
+    paper = (PAPER_COST.w_b, PAPER_COST.w_a, PAPER_COST.w_r)
+    assert (calibrated.w_b, calibrated.w_a, calibrated.w_r) != paper
 
 
 def test_golden_values_of_the_formulas():
@@ -149,7 +166,7 @@ def test_config_validation_names_the_key():
 
 
 def test_cost_is_monotone_in_speeds_and_mass():
-    cfg = CostConfig()
+    cfg = PAPER_COST
     base = cfg.w_b * cfg.C_base
     assert obstacle_cost(0.0, 0.0, 0.0, 0.0, 1500.0, cfg) == pytest.approx(base)
     speeds = np.linspace(0.0, 20.0, 21)
@@ -167,7 +184,7 @@ def test_cost_is_monotone_in_speeds_and_mass():
 
 
 def test_diffusion_weight_is_one_on_the_box_and_ends_continuously():
-    cfg = CostConfig()
+    cfg = PAPER_COST
     floor = np.exp(-0.5 * cfg.support_sigmas**2)
     w = diffusion_weight(np.array([0.0, 1.0, 3.999, 4.0, 6.0]), cfg)
     np.testing.assert_allclose(w[:2], [1.0 - floor, np.exp(-0.5) - floor], rtol=1e-14)

@@ -100,7 +100,10 @@ def test_risk_rises_as_a_follower_closes_on_a_stopped_leader():
         rows += [(0.0, 0.0, 0.0, 10.0, 4.5, 1.8, "car"), (4.5 + gap, 0.0, 0.0, 0.0, 4.5, 1.8, "car")]
         group += [k, k]
     r = integrated_risk(scene(rows, group=group), CFG)[0::2]
-    assert r[0] >= 0.0 and np.all(np.diff(r) > 0.0)
+    # 0 while the leader is beyond the field's look-ahead, then strictly rising as the gap closes
+    reach = np.flatnonzero(r > 0.0)
+    assert reach.size > 10 and np.all(r[: reach[0]] == 0.0)
+    assert np.all(np.diff(r[reach[0]:]) > 0.0)
 
 
 def test_obstacles_behind_or_far_aside_add_almost_nothing():
