@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+from db_support import db_url, pg_db, pg_url  # noqa: F401 - database fixtures for every test module
 
 REPO = Path(__file__).resolve().parents[1]
 DATA_ROOT = Path(os.environ.get("RISKSCREEN_DATA", REPO.parent / "shared" / "data" / "interaction"))

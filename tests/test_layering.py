@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-OURS = ("risk_labels", "model", "training", "service", "riskscreen", "bench", "tests")
+OURS = ("risk_labels", "model", "training", "service", "riskscreen", "store", "bench", "tests")
 
 # package -> our packages it may import (besides itself)
 ALLOWED: dict[str, set[str]] = {
@@ -52,8 +52,31 @@ def test_no_package_imports_one_downstream_of_it(package):
     bad = []
     for path in sorted((REPO / package).rglob("*.py")):
         ours = _imported_top_levels(path) & set(OURS)
+        if _is_cli_module(path):
+            ours -= {"store"}  # a stage's command may write its results to the database
         for name in sorted(ours - ALLOWED[package] - {package}):
             bad.append(f"{path.relative_to(REPO)} imports {name}")
+    assert not bad, bad
+
+
+def _is_cli_module(path: Path) -> bool:
+    return path.name == "cli.py" or path.name.endswith("_cli.py")
+
+
+def test_store_is_a_leaf_reached_only_from_commands_and_the_service_sink():
+    """`store` imports nothing of ours (its cli.py only the shared CLI helpers and recording names);
+    outside it, only command modules and service/sink.py import it, lazily for the service."""
+    bad = []
+    for path in sorted((REPO / "store").rglob("*.py")):
+        ours = _imported_top_levels(path) & set(OURS) - {"store"}
+        allowed = {"risk_labels"} if path.name == "cli.py" else set()
+        bad += [f"{path.relative_to(REPO)} imports {n}" for n in sorted(ours - allowed)]
+    for package in ("risk_labels", "model", "training", "service"):
+        for path in sorted((REPO / package).rglob("*.py")):
+            rel = path.relative_to(REPO).as_posix()
+            allowed = _is_cli_module(path) or rel == "service/sink.py"
+            if "store" in _imported_top_levels(path) and not allowed:
+                bad.append(f"{rel} imports store")
     assert not bad, bad
 
 
@@ -81,11 +104,12 @@ def _declared_distributions() -> set[str]:
     import tomllib
 
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    reqs = list(project["dependencies"]) + list(project["optional-dependencies"]["train"])
+    extras = project["optional-dependencies"]
+    reqs = list(project["dependencies"]) + list(extras["train"]) + list(extras["db"])
     return {re.split(r"[\s<>=!~\[;]", r, maxsplit=1)[0].lower().replace("_", "-") for r in reqs}
 
 
-@pytest.mark.parametrize("package", ["risk_labels", "model", "training", "riskscreen"])
+@pytest.mark.parametrize("package", ["risk_labels", "model", "training", "riskscreen", "store"])
 def test_third_party_imports_are_declared_dependencies(package):
     """A fresh `pip install riskscreen[train]` must have every library these packages import."""
     import sys
