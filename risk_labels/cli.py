@@ -72,6 +72,9 @@ def label(
         "--skip-bad-rows",
         help="Drop malformed rows (counted in the summary) instead of stopping at the first one.",
     ),
+    db: str | None = typer.Option(None, "--db", envvar="RISKSCREEN_DB", show_default=False, help="Also write "
+                                  "the labels to this database as each file is done (sqlite:///PATH or "
+                                  "postgresql+psycopg://USER@HOST/DB); a re-run replaces them."),
 ) -> None:
     """Label every agent at every frame with physics risk and surrogate safety measures."""
     from tqdm import tqdm
@@ -92,8 +95,15 @@ def label(
         dynamic_ncols=True,
     )
     done = {"files": 0}
+    sink = None
+    if db:
+        from store.cli import LabelSink
+
+        sink = LabelSink(db)
 
     def progress(result) -> None:
+        if sink is not None:
+            sink(result)
         done["files"] += 1
         bar.update(result.agent_frames)
         bar.set_postfix_str(f"files {done['files']}/{len(files)}")
@@ -116,6 +126,8 @@ def label(
     )
     if summary.skipped_rows:
         typer.secho(f"skipped {summary.skipped_rows} bad rows (--skip-bad-rows)", fg="yellow")
+    if sink is not None:
+        typer.echo(sink.close())
 
 
 def plot_track(

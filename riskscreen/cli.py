@@ -27,6 +27,7 @@ STAGE_CLI_MODULES = (
     "training.train_cli",
     "training.screen_cli",
     "service.cli",
+    "store.cli",
 )
 
 for _module in STAGE_CLI_MODULES:

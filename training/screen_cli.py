@@ -11,6 +11,7 @@ from pathlib import Path
 import typer
 
 from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, require_inputs
+from store.cli import DB_HELP, FROM_DB_HELP, catalogue_files, screen_to_db
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "model" / "bundled" / "riskscreen-small.onnx"
 
@@ -35,7 +36,8 @@ def _split_names(split: Path | None, val_fraction: float | None, split_seed: int
 
 
 def screen_command(
-    paths: list[Path] = typer.Argument(..., help=RECORDING_PATHS_HELP, show_default=False),
+    paths: list[Path] | None = typer.Argument(None, help=RECORDING_PATHS_HELP + " Or --from-db.",
+                                              show_default=False),
     model: Path = typer.Option(DEFAULT_MODEL, "--model", "-m", help="Exported ONNX model (default: the "
                                "bundled one)."),
     out: Path = typer.Option(Path("out/ranked.parquet"), "--out", "-o", help="Ranked table (Parquet)."),
@@ -62,6 +64,8 @@ def screen_command(
     threads: int = typer.Option(1, "--threads", min=1, help="onnxruntime intra-op threads."),
     report: Path | None = typer.Option(None, "--report", help="Also write `riskscreen report` into this "
                                        "folder (with the example figure, from --model and --cache-dir)."),
+    db: str | None = typer.Option(None, "--db", envvar="RISKSCREEN_DB", help=DB_HELP, show_default=False),
+    from_db: str | None = typer.Option(None, "--from-db", help=FROM_DB_HELP, show_default=False),
 ) -> None:
     """Rank windows by predicted risk (see SCREEN_HELP)."""
     import numpy as np
@@ -84,6 +88,9 @@ def screen_command(
                            threads=threads)
     except ValueError as exc:
         raise fail(str(exc)) from None
+    paths = paths or (catalogue_files(from_db) if from_db else [])
+    if not paths:
+        raise fail("give recording PATHs, or --from-db URL")
     require_inputs(paths, maps=maps, labels=labels)
     try:
         scorer = OnnxScreener(model, cfg)
@@ -114,7 +121,10 @@ def screen_command(
     n = len(ranked["score"])
     if n == 0:
         raise fail("no windows: the recordings are shorter than history + future frames")
-    write_ranked(ranked, out, screen_metadata(scorer, other, cfg, paths))
+    meta = screen_metadata(scorer, other, cfg, paths)
+    write_ranked(ranked, out, meta)
+    if db or from_db:
+        screen_to_db(db or from_db, ranked, meta, files)
     pos = int(ranked["label"].sum())
     for m in (scorer, other):
         if m is not None and m.rejected:
