@@ -99,7 +99,7 @@ def label(
     if db:
         from store.cli import LabelSink
 
-        sink = LabelSink(db)
+        sink = LabelSink(db)  # opened before labelling: a bad URL or a down server fails at once
 
     def progress(result) -> None:
         if sink is not None:

@@ -37,6 +37,21 @@ def _db_option() -> Any:
 # ----------------------------------------------------------------------------------------------
 
 
+def check_db(url: str | None) -> str | None:
+    """Open the database once before a long job (schema created or upgraded): a wrong URL, a
+    server that is down or a newer schema stops the command before any work (exit 2)."""
+    if not url:
+        return None
+    from store.errors import StoreError
+    from store.migrate import migrate
+
+    try:
+        migrate(url)
+    except StoreError as exc:
+        raise fail(str(exc)) from None
+    return url
+
+
 def screen_to_db(url: str, ranked: dict[str, Any], meta: dict[str, Any], files: list[Path]) -> None:
     """`riskscreen screen --db`: the ranked table into the database (one run); errors -> exit 2."""
     from risk_labels.recordings import recording_name

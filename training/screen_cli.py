@@ -11,7 +11,7 @@ from pathlib import Path
 import typer
 
 from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, require_inputs
-from store.cli import DB_HELP, FROM_DB_HELP, catalogue_files, screen_to_db
+from store.cli import DB_HELP, FROM_DB_HELP, catalogue_files, check_db, screen_to_db
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "model" / "bundled" / "riskscreen-small.onnx"
 
@@ -88,6 +88,7 @@ def screen_command(
                            threads=threads)
     except ValueError as exc:
         raise fail(str(exc)) from None
+    db = check_db(db or from_db)  # fail fast: a wrong URL or a down server before any scoring
     paths = paths or (catalogue_files(from_db) if from_db else [])
     if not paths:
         raise fail("give recording PATHs, or --from-db URL")
@@ -123,8 +124,8 @@ def screen_command(
         raise fail("no windows: the recordings are shorter than history + future frames")
     meta = screen_metadata(scorer, other, cfg, paths)
     write_ranked(ranked, out, meta)
-    if db or from_db:
-        screen_to_db(db or from_db, ranked, meta, files)
+    if db:
+        screen_to_db(db, ranked, meta, files)
     pos = int(ranked["label"].sum())
     for m in (scorer, other):
         if m is not None and m.rejected:
