@@ -16,6 +16,8 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
 from store.errors import WriteError
 from store.schema import WINDOW_BOOLS, WINDOW_FLOATS, WINDOW_INTS, WINDOW_TEXTS
 
@@ -92,28 +94,101 @@ def scenario_of(recording: str) -> str | None:
 
 
 def batch_rows(batch: Any) -> list[Mapping[str, Any]]:
-    """A batch (columns mapping or rows sequence) as a list of row mappings."""
-    if isinstance(batch, Mapping):
-        names = list(batch)
-        if not names:
-            return []
-        cols = []
-        n = None
-        for name in names:
-            col = batch[name]
-            col = col.tolist() if hasattr(col, "tolist") else list(col)
-            if n is None:
-                n = len(col)
-            elif len(col) != n:
-                raise WriteError(f"column {name!r} has {len(col)} values, column {names[0]!r} has {n}")
-            cols.append(col)
-        return [dict(zip(names, vals, strict=True)) for vals in zip(*cols, strict=True)]
+    """A batch given as a sequence of row mappings, checked to be one."""
     if isinstance(batch, Sequence) and not isinstance(batch, (str, bytes)):
         for i, row in enumerate(batch):
             if not isinstance(row, Mapping):
                 raise WriteError(f"row {i}: expected a mapping of column -> value, got {type(row).__name__}")
         return list(batch)
     raise WriteError(f"a batch is a mapping of columns or a list of rows, got {type(batch).__name__}")
+
+
+def _per_value(values: list, name: str, offset: int, convert: Any) -> list:
+    return [convert(v, f"row {offset + i}: {name}") for i, v in enumerate(values)]
+
+
+def _float_column(col: Any, name: str, offset: int) -> list:
+    try:
+        arr = np.asarray(col, dtype=np.float64)
+    except (TypeError, ValueError):
+        return _per_value(list(col), name, offset, as_float)  # raises, naming the first bad row
+    out = arr.tolist()
+    for i in np.flatnonzero(np.isnan(arr)).tolist():
+        out[i] = None
+    return out
+
+
+def _int_column(col: Any, name: str, offset: int) -> list:
+    arr = np.asarray(col)
+    if arr.dtype.kind in "iu":
+        return arr.tolist()
+    return _per_value(arr.tolist(), name, offset, as_int)
+
+
+def _text_column(col: Any, name: str, offset: int) -> list:
+    values = col.tolist() if hasattr(col, "tolist") else list(col)
+    if all(type(v) is str for v in values):
+        return [v or None for v in values]
+    return _per_value(values, name, offset, as_text)
+
+
+def _bool_column(col: Any, name: str, offset: int) -> list:
+    arr = np.asarray(col)
+    if arr.dtype.kind == "b":
+        return arr.tolist()
+    return _per_value(arr.tolist(), name, offset, as_bool)
+
+
+def window_rows_from_columns(batch: Mapping[str, Any], offset: int = 0) -> list[dict[str, Any]]:
+    """Checked database rows of a columns batch, converted column by column (numpy where it can)."""
+    names = list(batch)
+    n = None
+    for name in names:
+        length = len(batch[name])
+        if n is None:
+            n = length
+        elif length != n:
+            raise WriteError(f"column {name!r} has {length} values, column {names[0]!r} has {n}")
+    if not n:
+        return []
+    for key in ("recording", "start_frame"):
+        if key not in batch:
+            raise WriteError(f"row {offset}: column {key!r} is missing")
+    cols: dict[str, list] = {}
+    extra: dict[str, list] = {}
+    for name in names:
+        if name in IGNORED:
+            continue
+        col = batch[name]
+        if name in _FLOATS:
+            cols[name] = _float_column(col, name, offset)
+        elif name in _TEXTS or name == "recording":
+            cols[name] = _text_column(col, name, offset)
+        elif name in _INTS or name == "start_frame":
+            cols[name] = _int_column(col, name, offset)
+        elif name in _BOOLS:
+            cols[name] = _bool_column(col, name, offset)
+        else:
+            values = col.tolist() if hasattr(col, "tolist") else list(col)
+            extra[str(name)] = [_json_scalar(v) for v in values]
+    for i, (rec, frame) in enumerate(zip(cols["recording"], cols["start_frame"], strict=True)):
+        if rec is None:
+            raise WriteError(f"row {offset + i}: column 'recording' is missing")
+        if frame is None:
+            raise WriteError(f"row {offset + i}: column 'start_frame' is missing")
+    scen = cols.get("scenario") or [None] * n
+    recs = cols["recording"]
+    cols["scenario"] = [s if s is not None else scenario_of(r) for s, r in zip(scen, recs, strict=True)]
+    keys = list(cols)
+    rows = [dict(zip(keys, vals, strict=True)) for vals in zip(*cols.values(), strict=True)]
+    if extra:
+        ex_keys = list(extra)
+        for row, vals in zip(rows, zip(*extra.values(), strict=True), strict=True):
+            row["extra"] = dict(zip(ex_keys, vals, strict=True))
+    else:
+        for row in rows:
+            row["extra"] = None
+    return rows
 
 
 def window_row(row: Mapping[str, Any], where: str) -> dict[str, Any]:
@@ -149,38 +224,35 @@ def window_row(row: Mapping[str, Any], where: str) -> dict[str, Any]:
     return out
 
 
-def _float_list(v: Any, what: str, ndim: int) -> list | None:
+def float_array(v: Any, what: str, ndim: int) -> np.ndarray | None:
+    """A contiguous float64 array of rank `ndim` (None stays None); WriteError otherwise."""
     if v is None:
         return None
-    if hasattr(v, "tolist"):
-        v = v.tolist()
-
-    def walk(x: Any, depth: int) -> Any:
-        if depth == 0:
-            return as_float(x, what)
-        if not isinstance(x, (list, tuple)):
-            raise WriteError(f"{what}: expected a {ndim}-dimensional array of numbers")
-        return [walk(e, depth - 1) for e in x]
-
-    return walk(v, ndim)
+    try:
+        a = np.ascontiguousarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise WriteError(f"{what}: expected a {ndim}-dimensional array of numbers") from None
+    if a.ndim != ndim:
+        raise WriteError(f"{what}: expected a {ndim}-dimensional array of numbers, got shape {a.shape}")
+    return a
 
 
 def agent_row(agent: Mapping[str, Any], where: str) -> dict[str, Any]:
-    """Checked database values of one agent of a window."""
+    """Checked database values of one agent of a window (arrays as float64 numpy arrays)."""
     ident = agent.get("agent_id", agent.get("id"))
     agent_id = as_text(ident, f"{where}: agent_id")
     if agent_id is None:
         raise WriteError(f"{where}: agent_id is missing")
-    risk = _float_list(agent.get("risk"), f"{where}: risk", 1)
-    finite = [r for r in (risk or []) if r is not None]
+    risk = float_array(agent.get("risk"), f"{where}: risk", 1)
+    finite = risk[np.isfinite(risk)] if risk is not None else np.zeros(0)
     return {
         "agent_id": agent_id,
         "valid": bool(as_bool(agent.get("valid", True), f"{where}: valid")),
-        "peak_risk": max(finite) if finite else None,
+        "peak_risk": float(finite.max()) if finite.size else None,
         "risk": risk,
         "conflict_probability": as_float(agent.get("conflict_probability"), f"{where}: conflict_probability"),
-        "trajectories": _float_list(agent.get("trajectories"), f"{where}: trajectories", 3),
-        "probabilities": _float_list(agent.get("probabilities"), f"{where}: probabilities", 1),
+        "trajectories": float_array(agent.get("trajectories"), f"{where}: trajectories", 3),
+        "probabilities": float_array(agent.get("probabilities"), f"{where}: probabilities", 1),
     }
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql
 from sqlalchemy.types import TypeDecorator
@@ -39,9 +40,16 @@ class FloatArray(TypeDecorator):
     def process_bind_param(self, value: Any, dialect: Any) -> Any:
         if value is None:
             return None
-        if hasattr(value, "tolist"):
-            value = value.tolist()
-        return _finite_or_none(list(value))
+        a = np.asarray(value, dtype=np.float64)
+        return a.tolist() if np.isfinite(a).all() else _finite_or_none(a.tolist())
+
+
+def pg_array_literal(value: Any) -> str | None:
+    """PostgreSQL array input text of a float array (what COPY reads into real[]); NaN -> NULL."""
+    if value is None:
+        return None
+    text = str(np.asarray(value, dtype=np.float64).tolist())
+    return text.replace("[", "{").replace("]", "}").replace("nan", "NULL")
 
 
 def bigint_pk() -> Any:

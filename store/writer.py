@@ -36,7 +36,7 @@ from store.config import StoreConfig, store_config
 from store.engine import connect_checked, create_engine, resolve_url, safe_url, unreachable
 from store.errors import StoreError, WriteError
 from store.migrate import check_schema, migrate_engine
-from store.rows import agent_row, batch_rows, window_row
+from store.rows import agent_row, batch_rows, window_row, window_rows_from_columns
 
 _UPDATED = ("run_id", *S.WINDOW_VALUES, "extra")
 _INSERTED = ("run_id", "model_sha256", "recording", "start_frame", *S.WINDOW_VALUES, "extra")
@@ -50,6 +50,7 @@ _AGENT_COLUMNS = (
     "trajectories",
     "probabilities",
 )
+_AGENT_KINDS = ("int8", "text", "bool", "float8", "float4[]", "float8", "float4[]", "float4[]")  # binary COPY
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,7 +256,13 @@ def _replace_agents(conn: Any, ids: dict[tuple, int], rows: list[dict], agents: 
     if not flat:
         return 0
     if conn.dialect.name == "postgresql":
-        pg_copy(conn, "agent_risk", _AGENT_COLUMNS, (tuple(r[c] for c in _AGENT_COLUMNS) for r in flat))
+        from store.pgbinary import copy_stream
+
+        payload = copy_stream(_AGENT_KINDS, (tuple(r[c] for c in _AGENT_COLUMNS) for r in flat))
+        statement = f"COPY agent_risk ({', '.join(_AGENT_COLUMNS)}) FROM STDIN (FORMAT binary)"
+        raw = conn.connection.driver_connection
+        with driver_errors(statement), raw.cursor() as cur, cur.copy(statement) as copy:
+            copy.write(payload)
     else:
         conn.execute(sa.insert(a), flat)
     return len(flat)
@@ -282,8 +289,10 @@ def check_rows(
     batch: Any, agents: Sequence[Sequence[Mapping[str, Any]]] | None = None, offset: int = 0
 ) -> tuple[list[dict], list[list[dict]] | None]:
     """Checked window rows and agent rows of one batch (WriteError names the row and column)."""
-    raw = batch_rows(batch)
-    rows = [window_row(r, f"row {offset + i}") for i, r in enumerate(raw)]
+    if isinstance(batch, Mapping):
+        rows = window_rows_from_columns(batch, offset)
+    else:
+        rows = [window_row(r, f"row {offset + i}") for i, r in enumerate(batch_rows(batch))]
     if agents is None:
         return rows, None
     agents = list(agents)

@@ -480,3 +480,30 @@ def test_infinite_and_nan_helpers():
 
     assert as_float(np.float32("nan"), "x") is None
     assert math.isinf(as_float(np.inf, "x"))
+
+
+def test_arrays_with_nan_and_empty_arrays_round_trip(db_url):
+    batch = ranked_batch(2)
+    ags = [
+        [
+            {
+                "id": "a",
+                "risk": [0.5, float("nan"), 2.0],
+                "probabilities": [],
+                "trajectories": np.zeros((1, 2, 2)),
+            }
+        ],
+        [{"id": "b", "risk": np.arange(4, dtype=np.float32), "trajectories": None}],
+    ]
+    write_run(db_url, batch, agents=ags)
+    engine = create_engine(db_url)
+    with engine.connect() as conn:
+        got = {r.agent_id: r for r in conn.execute(sa.select(S.agent_risk)).all()}
+    engine.dispose()
+    assert got["a"].risk == [0.5, None, 2.0] and got["a"].peak_risk == 2.0
+    assert got["a"].probabilities == [] and np.asarray(got["a"].trajectories).shape == (1, 2, 2)
+    assert (
+        got["b"].risk == [0.0, 1.0, 2.0, 3.0]
+        and got["b"].trajectories is None
+        and got["b"].probabilities is None
+    )
