@@ -71,6 +71,11 @@ class ServiceConfig:
     drain_grace_s: float = _knob(30.0, "s after SIGTERM to answer queued work before exiting anyway")
     retry_after_s: int = _knob(1, "Retry-After seconds sent with 503 responses")
     log_level: str = _knob("info", "log level (debug, info, warning, error)")
+    sink: str = _knob("", "database URL every scored segment is written to (sqlite:///PATH or "
+                      "postgresql+psycopg://USER@HOST/DB); empty = no sink")
+    sink_spool: str = _knob("", "folder where the sink keeps results while its database is down "
+                            "(default: <tmp>/riskscreen-spool)")
+    sink_queue_segments: int = _knob(10000, "results the sink buffers in memory; more are dropped (counted)")
 
     def __post_init__(self) -> None:
         positive = (
@@ -83,6 +88,7 @@ class ServiceConfig:
             "max_payload_bytes",
             "max_stream_in_flight",
             "top_k",
+            "sink_queue_segments",
         )
         for name in positive:
             if getattr(self, name) <= 0:
@@ -98,6 +104,10 @@ class ServiceConfig:
                 raise ConfigError(f"{name} must hold positive sizes, got {getattr(self, name)}")
         if not self.providers:
             raise ConfigError("providers must name at least one onnxruntime execution provider")
+        if self.sink:
+            from service.sink import check_url  # sqlalchemy only when a sink is configured
+
+            check_url(self.sink)
 
 
 def knob_names() -> list[str]:

@@ -142,6 +142,7 @@ class ScoringCore:
         )
         self.ready = False
         self.draining = False
+        self.sink: Any = None  # service.sink.ResultSink with --sink: gets every scored result
 
     # -- validation --------------------------------------------------------------------------
 
@@ -229,6 +230,8 @@ class ScoringCore:
             raise Draining("the server is warming up and not ready yet; retry shortly")
         jobs = self.batcher.submit(prepared, deadline)
         outcomes = await asyncio.gather(*(self.batcher.result(j) for j in jobs), return_exceptions=True)
+        if self.sink is not None:  # never blocks: a bounded queue in front of the sink's thread
+            self.sink.submit([o for o in outcomes if not isinstance(o, BaseException)])
         for o in outcomes:
             if isinstance(o, BaseException):
                 raise o

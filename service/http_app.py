@@ -213,7 +213,10 @@ def create_app(core: ScoringCore) -> FastAPI:
     )
     async def ready() -> Response:
         ok = core.ready and not core.draining
-        return JSONResponse({"ready": ok}, status_code=200 if ok else 503)
+        body: dict[str, Any] = {"ready": ok}
+        if getattr(core, "sink", None) is not None:  # reported only: a database outage is spooled
+            body["sink"] = core.sink.status()
+        return JSONResponse(body, status_code=200 if ok else 503)
 
     @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
     async def prometheus() -> Response:

@@ -82,6 +82,16 @@ class Metrics:
         self.segments_scored = Counter(
             "riskscreen_segments_scored", "Segments run through the model", registry=r
         )
+        # the database sink (serve --sink, service/sink.py); zero without one
+        self.sink_rows = Counter(
+            "riskscreen_sink_rows",
+            "Scored segments by what the database sink did: written, spooled, replayed, dropped",
+            ["outcome"],
+            registry=r,
+        )
+        self.sink_queue_depth = Gauge("riskscreen_sink_queue_depth", "Results queued for it", registry=r)
+        self.sink_spool_rows = Gauge("riskscreen_sink_spool_rows", "Results in the sink's spool", registry=r)
+        self.sink_up = Gauge("riskscreen_sink_database_up", "1 while its database answers", registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -80,6 +80,9 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
     )
     maps = load_maps(cfg.maps)
     core = ScoringCore(cfg, runtime, metrics, maps)
+    from service.sink import open_sink
+
+    core.sink = open_sink(cfg, metrics, runtime)  # None without --sink
     core.batcher.start()
     metrics.ready.set(0)
 
@@ -144,6 +147,8 @@ async def _drain(
     queued = core.batcher.depth
     log_event("draining", queued=queued, grace_s=cfg.drain_grace_s)
     complete = await core.batcher.drained(cfg.drain_grace_s)
+    if getattr(core, "sink", None) is not None:  # write (or spool) what the sink still holds
+        await asyncio.get_running_loop().run_in_executor(None, core.sink.close, max(1.0, cfg.drain_grace_s))
     # every accepted segment is answered now. gRPC first: open calls and streams get the rest of
     # the grace period (new stream messages are answered UNAVAILABLE) while HTTP still answers
     # 503; then HTTP closes its connections once their responses are written.
