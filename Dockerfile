@@ -30,11 +30,15 @@ RUN python3.11 -m venv /opt/venv
 WORKDIR /app
 COPY service/requirements.txt service/requirements.txt
 RUN python -m pip install -r service/requirements.txt ${ONNXRUNTIME_PACKAGE}
+# the database sink (serve --sink URL; imported only when it is set): store/requirements.txt
+COPY store/requirements.txt store/requirements.txt
+RUN python -m pip install -r store/requirements.txt
 
 COPY proto/ proto/
 COPY risk_labels/ risk_labels/
 COPY model/ model/
 COPY service/ service/
+COPY store/ store/
 RUN python -m service.grpc_stubs
 
 RUN useradd --system --uid 10001 --no-create-home riskscreen

@@ -14,6 +14,7 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 
 import pytest
 from service_support import REPO, ServerProcess, build_test_model
@@ -126,6 +127,8 @@ def test_dockerfile_recipe_installs_and_serves_in_a_fresh_venv(tmp_path):
             "8",
             "--polyline-buckets",
             "16",
+            "--sink",
+            f"sqlite:///{tmp_path / 'sink.db'}",  # the image's database sink works too
         ],
         python=py,
         env={"PYTHONPATH": str(REPO), "VIRTUAL_ENV": str(venv)},
@@ -142,5 +145,19 @@ def test_dockerfile_recipe_installs_and_serves_in_a_fresh_venv(tmp_path):
         out = subprocess.run([py, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
         assert out.returncode == 0, out.stderr[-3000:]
         assert out.stdout.split() == ["d1", "d2"]
+        deadline = time.monotonic() + 30
+        while _sink_rows(tmp_path / "sink.db") != ["d1", "d2"]:
+            assert time.monotonic() < deadline, "the sink did not write both results"
+            time.sleep(0.2)
     finally:
         server.kill()
+
+
+def _sink_rows(path) -> list[str]:
+    import sqlite3
+
+    try:
+        with sqlite3.connect(path) as db:
+            return sorted(r[0] for r in db.execute("SELECT recording FROM windows"))
+    except sqlite3.Error:  # not created yet
+        return []
