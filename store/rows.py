@@ -2,8 +2,9 @@
 
 A *batch* of ranked rows is either a mapping of columns (name -> sequence or numpy array, all of
 one length, as `training.screen` produces them) or a sequence of row mappings. Columns of
-`store.schema.WINDOW_VALUES` go to their columns, `rank` is ignored (ranks are computed by the
-database, see `store.writer.rank_windows`), anything else goes to `windows.extra`.
+`store.schema.WINDOW_VALUES` go to their columns (a `rank` is stored as given; the writer's
+`close()` corrects it over all the model's windows, see `store.writer.rank_windows`), anything
+else goes to `windows.extra`.
 
 Per-agent data, optional, is one list per window of mappings with `agent_id` (or `id`), `valid`,
 `risk` (F,), and optionally `conflict_probability`, `trajectories` (K, F, 2), `probabilities` (K,):
@@ -21,7 +22,7 @@ import numpy as np
 from store.errors import WriteError
 from store.schema import WINDOW_BOOLS, WINDOW_FLOATS, WINDOW_INTS, WINDOW_TEXTS
 
-IGNORED = frozenset({"rank", "model_sha256", "run_id", "id", "segment"})
+IGNORED = frozenset({"model_sha256", "run_id", "id", "segment"})
 _FLOATS, _TEXTS, _INTS, _BOOLS = (
     frozenset(c) for c in (WINDOW_FLOATS, WINDOW_TEXTS, WINDOW_INTS, WINDOW_BOOLS)
 )

@@ -77,7 +77,7 @@ WINDOW_FLOATS: tuple[str, ...] = (
     "model_no_attn",
 )
 WINDOW_TEXTS: tuple[str, ...] = ("scenario", "driver", "counterpart", "conflict_pair")
-WINDOW_INTS: tuple[str, ...] = ("n_agents",)
+WINDOW_INTS: tuple[str, ...] = ("n_agents", "rank")
 WINDOW_BOOLS: tuple[str, ...] = ("label",)
 WINDOW_KEY: tuple[str, ...] = ("model_sha256", "recording", "start_frame")
 WINDOW_VALUES: tuple[str, ...] = (*WINDOW_TEXTS, *WINDOW_INTS, *WINDOW_FLOATS, *WINDOW_BOOLS)
@@ -103,9 +103,7 @@ windows = sa.Table(
     sa.Column("scored_at", sa.DateTime(timezone=True), nullable=False, server_default=sa.func.now()),
     sa.UniqueConstraint(*WINDOW_KEY, name="uq_windows_key"),
 )
-sa.Index("ix_windows_model_score", windows.c.model_sha256, windows.c.score)
-sa.Index("ix_windows_scenario", windows.c.scenario)
-sa.Index("ix_windows_run", windows.c.run_id)
+sa.Index("ix_windows_run", windows.c.run_id)  # the key's unique index serves the per-model reads
 
 agent_risk = sa.Table(
     "agent_risk",

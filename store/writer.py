@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as dt
+import functools
 import json
 import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -209,10 +210,38 @@ def pg_copy(conn: Any, table: str, columns: Sequence[str], rows: Iterable[Sequen
             copy.write_row(r)
 
 
-def _window_tuples(rows: list[dict], run_id: int, sha: str) -> Iterator[tuple]:
+def _window_tuples(
+    rows: list[dict], run_id: int, sha: str, order: Sequence[str] = _INSERTED
+) -> Iterator[tuple]:
+    """Parameter tuples of checked rows in column `order` (`extra` as JSON text)."""
+    i_run, i_sha, i_extra = (list(order).index(c) for c in ("run_id", "model_sha256", "extra"))
     for r in rows:
-        extra = r.get("extra")
-        yield (run_id, sha, *(r.get(c) for c in _INSERTED[2:-1]), json.dumps(extra) if extra else None)
+        values = [r.get(c) for c in order]
+        values[i_run], values[i_sha] = run_id, sha
+        values[i_extra] = json.dumps(values[i_extra]) if values[i_extra] else None
+        yield tuple(values)
+
+
+def _on_conflict_update(stmt: Any) -> Any:
+    w = S.windows.c
+    return stmt.on_conflict_do_update(
+        index_elements=[w.model_sha256, w.recording, w.start_frame],
+        set_={**{c: stmt.excluded[c] for c in _UPDATED}, "scored_at": sa.func.now()},
+    )
+
+
+@functools.cache
+def _sqlite_upsert() -> tuple[str, tuple[str, ...]]:
+    """(SQL, parameter order) of the SQLite upsert, compiled once: executemany then takes plain
+    tuples (SQLAlchemy's per-row parameter processing cost more than the insert itself)."""
+    from sqlalchemy.dialects import sqlite
+
+    stmt = _on_conflict_update(sqlite.insert(S.windows).values({c: sa.bindparam(c) for c in _INSERTED}))
+    compiled = stmt.compile(dialect=sqlite.dialect())
+    order = tuple(compiled.positiontup)
+    if sorted(order) != sorted(_INSERTED):
+        raise RuntimeError(f"unexpected parameters in the compiled SQLite upsert: {order}")
+    return str(compiled), order
 
 
 def _upsert_windows(conn: Any, rows: list[dict], run_id: int, sha: str, want_ids: bool) -> dict[tuple, int]:
@@ -220,25 +249,18 @@ def _upsert_windows(conn: Any, rows: list[dict], run_id: int, sha: str, want_ids
     if conn.dialect.name == "postgresql":
         conn.execute(sa.schema.CreateTable(_STAGE, if_not_exists=True))  # per session; rows go at commit
         pg_copy(conn, _STAGE.name, _INSERTED, _window_tuples(rows, run_id, sha))
-        stmt = _upsert(conn, S.windows).from_select(
-            list(_INSERTED), sa.select(*(_STAGE.c[c] for c in _INSERTED))
+        stmt = _on_conflict_update(
+            _upsert(conn, S.windows).from_select(
+                list(_INSERTED), sa.select(*(_STAGE.c[c] for c in _INSERTED))
+            )
         )
-    else:
-        stmt = _upsert(conn, S.windows)
-        params = [
-            {"run_id": run_id, "model_sha256": sha, **{c: r.get(c) for c in _INSERTED[2:]}} for r in rows
-        ]
-    stmt = stmt.on_conflict_do_update(
-        index_elements=[w.model_sha256, w.recording, w.start_frame],
-        set_={**{c: stmt.excluded[c] for c in _UPDATED}, "rank": None, "scored_at": sa.func.now()},
-    )
-    if conn.dialect.name == "postgresql":
         if want_ids:
             res = conn.execute(stmt.returning(w.id, w.recording, w.start_frame))
             return {(rec, sf): i for i, rec, sf in res}
         conn.execute(stmt)
         return {}
-    conn.execute(stmt, params)
+    sql, order = _sqlite_upsert()
+    conn.exec_driver_sql(sql, list(_window_tuples(rows, run_id, sha, order)))
     if not want_ids:
         return {}
     keys = [(r["recording"], r["start_frame"]) for r in rows]

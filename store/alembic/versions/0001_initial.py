@@ -79,8 +79,6 @@ def upgrade() -> None:
         sa.ForeignKeyConstraint(["run_id"], ["screen_runs.id"], name="fk_windows_run_id", ondelete="CASCADE"),
         sa.UniqueConstraint("model_sha256", "recording", "start_frame", name="uq_windows_key"),
     )
-    op.create_index("ix_windows_model_score", "windows", ["model_sha256", "score"])
-    op.create_index("ix_windows_scenario", "windows", ["scenario"])
     op.create_index("ix_windows_run", "windows", ["run_id"])
     op.create_table(
         "agent_risk",
