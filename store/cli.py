@@ -52,20 +52,50 @@ def check_db(url: str | None) -> str | None:
     return url
 
 
-def screen_to_db(url: str, ranked: dict[str, Any], meta: dict[str, Any], files: list[Path]) -> None:
-    """`riskscreen screen --db`: the ranked table into the database (one run); errors -> exit 2."""
-    from risk_labels.recordings import recording_name
-    from store.errors import StoreError
-    from store.screen import write_ranked
+class ScreenSink:
+    """`riskscreen screen --db` as the rows are produced: one run, `write(batch, agents=None)` per
+    batch of ranked rows (columns mapping or list of row dicts), `close()` at the end (ranks the
+    model's windows, prints a summary). Any database problem is one error line and exit 2."""
 
-    try:
-        summary = write_ranked(url, ranked, meta, [(recording_name(f)[0], f) for f in files])
-    except StoreError as exc:
-        raise fail(str(exc)) from None
-    typer.echo(
-        f"{summary.windows} windows -> database run {summary.run_id} "
-        f"({summary.transactions} transactions, {summary.seconds:.2f} s)"
-    )
+    def __init__(self, url: str, meta: dict[str, Any], files: list[Path]) -> None:
+        from risk_labels.recordings import recording_name
+        from store.errors import StoreError
+        from store.screen import open_screen_writer
+
+        self._error = StoreError
+        try:
+            self.writer = open_screen_writer(url, meta, [(recording_name(f)[0], f) for f in files])
+        except StoreError as exc:
+            raise fail(str(exc)) from None
+
+    def write(self, batch: Any, agents: Any = None) -> None:
+        try:
+            self.writer.write(batch, agents=agents)
+        except self._error as exc:
+            self.writer.abort()
+            raise fail(str(exc)) from None
+
+    def close(self) -> None:
+        try:
+            s = self.writer.close()
+        except self._error as exc:
+            raise fail(str(exc)) from None
+        typer.echo(
+            f"{s.windows} windows -> database run {s.run_id} "
+            f"({s.transactions} transactions, {s.seconds:.2f} s)"
+        )
+
+
+def screen_to_db(url: str, ranked: dict[str, Any], meta: dict[str, Any], files: list[Path]) -> None:
+    """`riskscreen screen --db` with a finished ranked table: ScreenSink fed in slices."""
+    from store.config import store_config
+
+    sink = ScreenSink(url, meta, files)
+    step = store_config().batch_windows
+    n = len(ranked["score"]) if "score" in ranked else 0
+    for start in range(0, n, step):
+        sink.write({c: v[start : start + step] for c, v in ranked.items()})
+    sink.close()
 
 
 def catalogue_files(url: str) -> list[Path]:

@@ -247,3 +247,50 @@ def test_screen_with_a_bad_url_fails_before_scoring(inputs, tmp_path):
     res = runner.invoke(app, _screen_args(inputs, tmp_path / "never.parquet", "--db", "mysql://x@y/z"))
     assert res.exit_code == 2 and "unsupported database" in res.output
     assert not (tmp_path / "never.parquet").exists()
+
+
+def test_screen_sink_takes_batches_as_a_streaming_screen_produces_them(db_url, inputs, tmp_path, capsys):
+    """The call sequence the streaming screen path uses: ScreenSink(url, meta, files), write(rows
+    batch, agents) per scored batch, close(); rows carry the second-stage explanation columns."""
+    import numpy as np
+
+    from store.cli import ScreenSink
+
+    meta = {"model": {"path": "m.onnx", "sha256": "9" * 64}, "aggregation": "max"}
+    files = sorted((inputs["data"] / "DR_TEST_Synthetic").glob("*.csv"))
+    sink = ScreenSink(db_url, meta, files)
+    rng = np.random.default_rng(1)
+    for b in range(5):
+        rows = [
+            {
+                "recording": "DR_TEST_Synthetic/vehicle_tracks_000",
+                "scenario": "DR_TEST_Synthetic",
+                "start_frame": 1 + 10 * (4 * b + i),
+                "score": float(rng.random()),
+                "driver": "2",
+                "counterpart": "1",
+                "peak_t_s": 1.3,
+                "conflict_probability": 0.7,
+                "fused_logit": -0.2,
+                "label": False,
+                "inv_ttc": float("inf"),
+            }
+            for i in range(4)
+        ]
+        agents = [
+            [
+                {"id": "1", "valid": True, "risk": rng.random(30), "conflict_probability": 0.1},
+                {"id": "2", "valid": True, "risk": rng.random(30), "conflict_probability": 0.7},
+            ]
+            for _ in rows
+        ]
+        sink.write(rows, agents=agents)
+    sink.close()
+    assert "20 windows -> database run" in capsys.readouterr().out
+    got = _query(
+        db_url, "SELECT rank, counterpart, peak_t_s, conflict_probability, inv_ttc FROM windows ORDER BY rank"
+    )
+    assert [r[0] for r in got] == list(range(1, 21))
+    assert {r[1:] for r in got} == {("1", 1.3, 0.7, float("inf"))}
+    assert _query(db_url, "SELECT count(*) FROM agent_risk") == [(40,)]
+    assert _query(db_url, "SELECT count(*) FROM recordings WHERE sha256 IS NOT NULL") == [(2,)]
