@@ -9,10 +9,12 @@ While the database is down (refused, closed, connection lost, timeout) the threa
 batches to a spool of JSON-lines files (`--sink-spool`, fsynced), retries the database with a
 backoff (0.5 s doubling to 10 s) and, once it answers, replays the spool file by file (one
 transaction per file, the file removed after its commit; replaying twice is harmless, the writes
-are upserts). Spool files are locked (flock) while a process appends to or replays them, so the
-processes of `--workers N` can share one folder and a restarted server replays what a previous one
-left. A result is *dropped* (counted, logged) only when the queue is full or the spool cannot be
-written either (a full disk): the service keeps serving.
+are upserts), new results going straight to the database meanwhile, so the spool only shrinks (a
+segment scored again while its older result is still spooled may end with the older one: the
+same model's score of the same segment). Spool files are locked (flock) while a process appends
+to or replays them, so the processes of `--workers N` can share one folder, and a restarted
+server replays what a previous one left. A result is *dropped* (counted, logged) only when the
+queue is full or the spool cannot be written either (a full disk): the service keeps serving.
 
 `/metrics`: `riskscreen_sink_rows_total{outcome="written|spooled|replayed|dropped"}`, the queue
 depth and rows waiting in the spool. Readiness carries `status()`; liveness never looks at it.
@@ -348,7 +350,7 @@ class ResultSink:
         rows, agents = self._convert(results)
         if not rows:
             return
-        if self._db_due() and not self._pending:
+        if self._db_due():  # with a spool still pending too: the spool only shrinks while replaying
             outcome = self._write(rows, agents)
             if outcome == "ok":
                 self._count("written", len(rows))

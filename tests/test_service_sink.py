@@ -142,9 +142,25 @@ def test_a_closed_database_is_spooled_then_replayed(pg_db, tmp_path):
     assert sink.status()["state"] == "spooling" and "not currently accepting connections" in sink.last_error
     assert list((tmp_path / "spool").glob("*.jsonl"))
     admin.execute(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
-    _wait(lambda: sink.counts.replayed == 1500, 60, "the spool replayed")
-    sink.close(30)
-    assert _count(url) == 1500 and sink.counts.dropped == 0
+    more = _results(4000, prefix="DR_S/vehicle_tracks_001")
+    deadline, sent = time.monotonic() + 120, 0
+    # results keep coming while the spool is replayed: it must still empty (new ones go straight in)
+    while not (sink.state == "writing" and sink.status()["spooled_pending"] == 0):
+        assert time.monotonic() < deadline and sent < len(more), (
+            f"spool not replayed under load: {sink.status()}"
+        )
+        sink.submit(more[sent : sent + 10])
+        sent += 10
+        time.sleep(0.01)
+    spooled = sink.counts.spooled
+    for _ in range(30):  # and once recovered, nothing more is spooled
+        sink.submit(more[sent : sent + 10])
+        sent += 10
+        time.sleep(0.01)
+    sink.close(60)
+    assert sink.counts.spooled == spooled == sink.counts.replayed and sink.counts.dropped == 0
+    assert sink.counts.written + sink.counts.replayed == 1500 + sent
+    assert _count(url) == 1500 + sent
     assert not list((tmp_path / "spool").glob("*.jsonl"))
 
 
