@@ -270,6 +270,13 @@ def test_the_service_imports_no_database_library_without_a_sink():
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
+    # and with one, what the sink loads stays within the service's rules: no torch, training or pandas
+    code = (
+        "import sys, service.sink, store.writer, store.migrate, store.engine, store.rows, store.pgbinary; "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'training', 'pandas')]; "
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
 # ---------------------------------------------------------------------------------------------
