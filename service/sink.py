@@ -220,6 +220,7 @@ class ResultSink:
         self._retry_at = 0.0
         self._backoff = RETRY_MIN_S
         self._stop = threading.Event()
+        self._spool_after = float("inf")
         self._lock = threading.Lock()
         self._pending = self.spool.pending_rows()
         self._thread = threading.Thread(target=self._main, name="riskscreen-sink", daemon=True)
@@ -246,7 +247,7 @@ class ResultSink:
                 lost += 1
         if lost:
             self._count("dropped", lost)
-            self._error(f"sink queue full ({self.queue.maxsize} results): {lost} results dropped")
+            self._error(f"sink queue full ({self.queue.maxsize} results): results dropped (see /metrics)")
 
     def status(self) -> dict[str, Any]:
         return {
@@ -260,6 +261,7 @@ class ResultSink:
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Stop taking results, write (or spool) what is queued, end the run; waits up to timeout_s."""
+        self._spool_after = time.monotonic() + timeout_s / 2  # then the rest goes to the (fast) spool
         self._stop.set()
         self._thread.join(timeout_s)
         if self._thread.is_alive():
@@ -350,7 +352,8 @@ class ResultSink:
         rows, agents = self._convert(results)
         if not rows:
             return
-        if self._db_due():  # with a spool still pending too: the spool only shrinks while replaying
+        late = self._stop.is_set() and time.monotonic() > self._spool_after  # shutting down, slow database
+        if self._db_due() and not late:  # with a spool still pending too: the spool only shrinks
             outcome = self._write(rows, agents)
             if outcome == "ok":
                 self._count("written", len(rows))
