@@ -72,6 +72,9 @@ def label(
         "--skip-bad-rows",
         help="Drop malformed rows (counted in the summary) instead of stopping at the first one.",
     ),
+    db: str | None = typer.Option(None, "--db", envvar="RISKSCREEN_DB", show_default=False, help="Also write "
+                                  "the labels to this database as each file is done (sqlite:///PATH or "
+                                  "postgresql+psycopg://USER@HOST/DB); a re-run replaces them."),
 ) -> None:
     """Label every agent at every frame with physics risk and surrogate safety measures."""
     from risk_labels.pipeline import label_files
@@ -84,8 +87,15 @@ def label(
     started = time.perf_counter()
     bar = progress_bar(total=len(files), unit="files", desc="labelling")
     done = {"rows": 0}
+    sink = None
+    if db:
+        from store.cli import LabelSink
+
+        sink = LabelSink(db)  # opened before labelling: a bad URL or a down server fails at once
 
     def progress(result) -> None:
+        if sink is not None:
+            sink(result)
         done["rows"] += result.agent_frames
         bar.update(1)
         bar.set_postfix_str(f"{done['rows']:,} agent-frames")
@@ -108,6 +118,8 @@ def label(
     )
     if summary.skipped_rows:
         typer.secho(f"skipped {summary.skipped_rows} bad rows (--skip-bad-rows)", fg="yellow")
+    if sink is not None:
+        typer.echo(sink.close())
 
 
 def plot_track(

@@ -11,6 +11,7 @@ from pathlib import Path
 import typer
 
 from risk_labels.cli_common import RECORDING_PATHS_HELP, REQUIRE_MAPS_HELP, check_maps, fail, require_inputs
+from store.cli import DB_HELP, FROM_DB_HELP, catalogue_files, check_db
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "model" / "bundled" / "riskscreen-small.onnx"
 
@@ -35,8 +36,8 @@ def _split_names(split: Path | None, val_fraction: float | None, split_seed: int
 
 
 def screen_command(
-    paths: list[Path] = typer.Argument(..., help=RECORDING_PATHS_HELP, show_default=False,
-                                       metavar="PATHS"),
+    paths: list[Path] | None = typer.Argument(None, help=RECORDING_PATHS_HELP + " Or --from-db.",
+                                              show_default=False, metavar="PATHS"),
     model: Path = typer.Option(DEFAULT_MODEL, "--model", "-m", help="Exported ONNX model (default: the "
                                "bundled one)."),
     out: Path = typer.Option(Path("out/ranked.parquet"), "--out", "-o", help="Ranked table (Parquet)."),
@@ -68,17 +69,23 @@ def screen_command(
     report: Path | None = typer.Option(None, "--report", help="Also write `riskscreen report` into this "
                                        "folder (with the example figure, from --model and --cache-dir)."),
     require_maps: bool = typer.Option(False, "--require-maps", help=REQUIRE_MAPS_HELP),
+    db: str | None = typer.Option(None, "--db", envvar="RISKSCREEN_DB", help=DB_HELP, show_default=False),
+    from_db: str | None = typer.Option(None, "--from-db", help=FROM_DB_HELP, show_default=False),
 ) -> None:
     """Rank windows by predicted risk (see SCREEN_HELP)."""
     from risk_labels.recordings import find_recording_files, recording_name
     from training.cache import maps_missing_in_shards, recording_file, scenarios_without_map
-    from training.screen import OnnxScreener, ScreenConfig, ScreenJob, window_shards
+    from training.screen import OnnxScreener, ScreenConfig, ScreenJob, screen_metadata, window_shards
 
     try:
         cfg = ScreenConfig(aggregation=aggregation, top_k_agents=top_k, batch_size=batch_size,
                            threads=threads, workers=workers)
     except ValueError as exc:
         raise fail(str(exc)) from None
+    db = check_db(db or from_db)  # fail fast: a wrong URL or a down server before any scoring
+    paths = paths or (catalogue_files(from_db) if from_db else [])
+    if not paths:
+        raise fail("give recording PATHs, or --from-db URL")
     require_inputs(paths, maps=maps, labels=labels)
     extra_paths = {name: p for name, p in (("model_no_attn", no_attn_model),
                                            ("model_no_conflict", no_conflict_model)) if p is not None}
@@ -115,7 +122,8 @@ def screen_command(
     job = ScreenJob(model=str(model), extra={k: str(v) for k, v in extra_paths.items()}, cfg=cfg,
                     keep=None if keep_names is None else frozenset(keep_names))
     no_map = maps_missing_in_shards(s for s, _ in shards)
-    n, pos, rejected, nan_scores = _stream_to_table(shards, job, out, scorer, extra, paths, overlap, no_map)
+    meta = screen_metadata(scorer, extra, cfg, paths, overlap, no_map)
+    n, pos, rejected, nan_scores = _stream_to_table(shards, job, out, meta, db, files)
     if rejected:
         typer.secho(f"Warning: {rejected} windows rejected by the feature builder (scored NaN, ranked last "
                     "by the report)", err=True, fg="yellow")
@@ -127,22 +135,30 @@ def screen_command(
         report_command(out, report, model=model, cache_dir=cache_dir)
 
 
-def _stream_to_table(shards, job, out: Path, scorer, extra, paths, overlap,
-                     maps_missing) -> tuple[int, int, int, int]:
-    """Score every shard (in job.cfg.workers processes), append the rows as they come, then rank.
+def _stream_to_table(shards, job, out: Path, meta: dict, db: str | None, files: list[Path]
+                     ) -> tuple[int, int, int, int]:
+    """Score every shard (in job.cfg.workers processes) and hand each shard's rows, as they come,
+    to the Parquet writer and (with --db) the database writer; then rank both.
 
     Returns (windows, positives, rejected windows, NaN scores); fails with exit 2 and no output
     file when there is no window at all.
     """
     import numpy as np
 
-    from training.screen import EXTRA_MODELS, RANKED_COLUMNS, RankedWriter, screen_metadata, screen_stream
+    from training.screen import EXTRA_MODELS, RANKED_COLUMNS, RankedWriter, screen_stream
 
-    writer = RankedWriter(out, [*RANKED_COLUMNS, *[c for c in EXTRA_MODELS if c in extra]])
+    writer = RankedWriter(out, [*RANKED_COLUMNS, *[c for c in EXTRA_MODELS if c in job.extra]])
+    sink = None
+    if db:
+        from store.cli import ScreenSink
+
+        sink = ScreenSink(db, meta, files)
     n = pos = rejected = nan_scores = 0
     try:
         for cols, bad in screen_stream(shards, job):
             writer.add(cols)
+            if sink is not None:
+                sink.write(cols)
             n += len(cols["score"])
             pos += int(np.sum(cols["label"]))
             rejected += bad
@@ -153,7 +169,9 @@ def _stream_to_table(shards, job, out: Path, scorer, extra, paths, overlap,
     if n == 0:
         writer.abort()
         raise fail("no windows: the recordings are shorter than history + future frames")
-    writer.finish(screen_metadata(scorer, extra, job.cfg, paths, overlap, maps_missing))
+    writer.finish(meta)
+    if sink is not None:
+        sink.close()
     return n, pos, rejected, nan_scores - rejected
 
 
