@@ -8,5 +8,5 @@ command -v "$PY" >/dev/null || PY=python3
 "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[dev]"
+.venv/bin/python -m pip install -q -e ".[dev,ray]"  # ray: the optional --engine ray (tests use it)
 echo "riskscreen installed in $(pwd)/.venv"

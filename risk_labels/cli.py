@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 
 from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, load_stage_config
+from risk_labels.ray_engine import ENGINE_HELP, RAY_ADDRESS_HELP, RETRIES_HELP, Engine
 
 METRICS_HELP = (
     "Comma-separated metrics: risk (integrated DRF x dynamic cost), podar, ttc (s), thw (s), "
@@ -72,6 +73,9 @@ def label(
         "--skip-bad-rows",
         help="Drop malformed rows (counted in the summary) instead of stopping at the first one.",
     ),
+    engine: Engine = typer.Option(Engine.local, "--engine", help=ENGINE_HELP),
+    ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
+    retries: int = typer.Option(3, "--retries", min=0, help=RETRIES_HELP),
 ) -> None:
     """Label every agent at every frame with physics risk and surrogate safety measures."""
     from tqdm import tqdm
@@ -82,6 +86,17 @@ def label(
     cfg = _config(config, overrides)
     names = _metrics(metrics)
     files = _files(paths)
+    if engine is Engine.ray:
+        from risk_labels import ray_engine
+
+        if csv:
+            raise fail("--csv: --engine ray writes partitioned Parquet only")
+        try:
+            summary = ray_engine.label_with_ray(files, out, cfg, names, skip_bad_rows=skip_bad_rows,
+                                                address=ray_address, num_cpus=workers, max_retries=retries)
+        except (ValueError, ImportError) as exc:
+            raise fail(str(exc)) from None
+        return ray_engine.finish_cli(summary)
     started = time.perf_counter()
     bar = tqdm(
         total=None,
@@ -224,7 +239,10 @@ LABEL_HELP = (
     '(case files: ".../case_<id>"). Rows are sorted by recording, track_id, frame_id, whatever --workers.\n\n'
     "Columns: risk (integrated DRF x dynamic cost, >= 0), podar (>= 0), ttc, thw and pet in seconds "
     "with inf for none, drac in m/s^2 (0 when nothing closes in).\n\n"
-    "Malformed rows stop the run with the file, line and column (exit code 2) unless --skip-bad-rows."
+    "Malformed rows stop the run with the file, line and column (exit code 2) unless --skip-bad-rows.\n\n"
+    "--engine ray: --out is a folder, one Parquet file per recording file (scenario=<scenario>/<stem>"
+    ".parquet) plus _manifest.json; a bad file fails alone (listed, exit code 2), a re-run skips the "
+    "finished files. docs/SCALE.md."
 )
 HIST_HELP = (
     "Histograms of 1/TTC and integrated risk over many agent-frames, and their statistics.\n\n"

@@ -76,12 +76,14 @@ def test_risk_labels_is_numpy_only():
 
 
 def _declared_distributions() -> set[str]:
-    """Distribution names in pyproject's dependencies and the `train` extra (not test-only ones)."""
+    """Distribution names in pyproject's dependencies and the `train` and `ray` extras (not
+    test-only ones; Ray is imported lazily, by the `--engine ray` modules only)."""
     import re
     import tomllib
 
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    reqs = list(project["dependencies"]) + list(project["optional-dependencies"]["train"])
+    extras = project["optional-dependencies"]
+    reqs = list(project["dependencies"]) + list(extras["train"]) + list(extras["ray"])
     return {re.split(r"[\s<>=!~\[;]", r, maxsplit=1)[0].lower().replace("_", "-") for r in reqs}
 
 
@@ -100,6 +102,18 @@ def test_third_party_imports_are_declared_dependencies(package):
             if not provided & declared:
                 missing.append(f"{path.relative_to(REPO)} imports {name} ({', '.join(sorted(provided))})")
     assert not missing, missing
+
+
+def test_only_the_ray_engine_modules_import_ray():
+    """Ray is an optional extra: the service never imports it, the stages only in their engine modules."""
+    engine_modules = {"risk_labels/ray_engine.py", "training/ray_stages.py"}
+    bad = []
+    for package in ("risk_labels", "model", "training", "service", "riskscreen"):
+        for path in sorted((REPO / package).rglob("*.py")):
+            rel = path.relative_to(REPO).as_posix()
+            if "ray" in _imported_top_levels(path) and rel not in engine_modules:
+                bad.append(rel)
+    assert not bad, bad
 
 
 def test_screening_and_cache_modules_load_without_torch():

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, load_stage_config, require_inputs
+from risk_labels.ray_engine import ENGINE_HELP, RAY_ADDRESS_HELP, RETRIES_HELP, Engine
 
 
 def build_cache_command(
@@ -50,6 +51,9 @@ def build_cache_command(
         help="TOML overriding FeatureConfig (history, future, max_agents, map_radius_m, ...).",
     ),
     force: bool = typer.Option(False, "--force", help="Rebuild shards even when they are up to date."),
+    engine: Engine = typer.Option(Engine.local, "--engine", help=ENGINE_HELP),
+    ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
+    retries: int = typer.Option(3, "--retries", min=0, help=RETRIES_HELP),
 ) -> None:
     """Build the window cache that `riskscreen train` reads.
 
@@ -65,6 +69,17 @@ def build_cache_command(
     risk_cfg = load_stage_config(RiskLabelConfig, config)
     feat_cfg = load_stage_config(FeatureConfig, feature_config)
     require_inputs(paths, maps=maps, labels=labels)
+    if engine is Engine.ray:
+        from risk_labels.ray_engine import finish_cli
+        from training.ray_stages import build_cache_with_ray
+
+        try:
+            summary = build_cache_with_ray(paths, cache_dir, risk_cfg, feat_cfg, labels_parquet=labels,
+                                           maps_dir=maps, force=force, address=ray_address,
+                                           num_cpus=workers, max_retries=retries)
+        except (ValueError, FileNotFoundError, ImportError) as exc:
+            raise fail(str(exc)) from None
+        return finish_cli(summary)
     started = time.perf_counter()
     try:
         results = build_cache(

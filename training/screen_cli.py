@@ -11,6 +11,7 @@ from pathlib import Path
 import typer
 
 from risk_labels.cli_common import RECORDING_PATHS_HELP, fail, require_inputs
+from risk_labels.ray_engine import ENGINE_HELP, RAY_ADDRESS_HELP, RETRIES_HELP, Engine
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "model" / "bundled" / "riskscreen-small.onnx"
 
@@ -62,6 +63,11 @@ def screen_command(
     threads: int = typer.Option(1, "--threads", min=1, help="onnxruntime intra-op threads."),
     report: Path | None = typer.Option(None, "--report", help="Also write `riskscreen report` into this "
                                        "folder (with the example figure, from --model and --cache-dir)."),
+    engine: Engine = typer.Option(Engine.local, "--engine", help=ENGINE_HELP),
+    ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
+    retries: int = typer.Option(3, "--retries", min=0, help=RETRIES_HELP),
+    parts: Path | None = typer.Option(None, "--parts", help="With --engine ray: folder of the per-recording "
+                                      "partitions and manifest (default: <out stem>_parts beside --out)."),
 ) -> None:
     """Rank windows by predicted risk (see SCREEN_HELP)."""
     import numpy as np
@@ -103,14 +109,28 @@ def screen_command(
     files = [f for f in files if keep(recording_name(f)[0])]
     if not files:
         raise fail("no recording file under PATH is in the requested split")
-    try:
-        shards = window_shards(files, cache_dir, scorer.feature_cfg, maps_dir=maps, labels_table=labels,
-                               workers=workers)
-    except (FileNotFoundError, ValueError) as exc:
-        raise fail(str(exc)) from None
-    total = sum(n for _, n in shards)
-    cols = screen_windows(iter_shard_windows(shards, keep), scorer, other, cfg, total=total)
-    ranked = rank_columns(cols)
+    summary = None
+    if engine is Engine.ray:
+        from risk_labels.ray_engine import echo_summary
+        from training.ray_stages import screen_with_ray
+
+        try:
+            cols, summary = screen_with_ray(files, cache_dir, scorer, other, cfg,
+                                            parts or out.with_name(f"{out.stem}_parts"), maps_dir=maps,
+                                            labels_table=labels, keep_names=keep_names, address=ray_address,
+                                            num_cpus=workers, max_retries=retries)
+        except (ValueError, ImportError) as exc:
+            raise fail(str(exc)) from None
+        echo_summary(summary)
+    else:
+        try:
+            shards = window_shards(files, cache_dir, scorer.feature_cfg, maps_dir=maps, labels_table=labels,
+                                   workers=workers)
+        except (FileNotFoundError, ValueError) as exc:
+            raise fail(str(exc)) from None
+        total = sum(n for _, n in shards)
+        cols = screen_windows(iter_shard_windows(shards, keep), scorer, other, cfg, total=total)
+    ranked = rank_columns(cols) if cols else {"score": []}
     n = len(ranked["score"])
     if n == 0:
         raise fail("no windows: the recordings are shorter than history + future frames")
@@ -128,6 +148,10 @@ def screen_command(
     typer.echo(f"{n} windows from {len(files)} files, {pos} positive ({pos / n:.1%}) -> {out}")
     if report is not None:
         report_command(out, report, model=model, cache_dir=cache_dir)
+    if summary is not None:
+        from risk_labels.ray_engine import exit_on_failures
+
+        exit_on_failures(summary)
 
 
 def report_command(
