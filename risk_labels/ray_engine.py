@@ -280,9 +280,17 @@ class Manifest:
 # ---------------------------------------------------------------------------------------------
 
 
+class FileTaskError(RuntimeError):
+    """The work on one file raised; carries `"<exception type>: <message>"` (always picklable, unlike
+    some exceptions, e.g. ones whose __init__ takes other arguments than their message)."""
+
+
 def _run_one(task: Callable[[Path], dict[str, Any]], path: str) -> dict[str, Any]:
     t0 = time.perf_counter()
-    out = dict(task(Path(path)))
+    try:
+        out = dict(task(Path(path)))
+    except Exception as exc:
+        raise FileTaskError(f"{type(exc).__name__}: {exc}") from None
     out["seconds"] = time.perf_counter() - t0
     return out
 
@@ -292,6 +300,8 @@ def error_text(exc: BaseException) -> str:
     ray = require_ray()
     if isinstance(exc, ray.exceptions.RayTaskError):
         cause = exc.cause if getattr(exc, "cause", None) is not None else exc
+        if isinstance(cause, FileTaskError):
+            return str(cause)
         if cause is not exc:
             return f"{type(cause).__name__}: {cause}"
     text = str(exc).strip().splitlines()
