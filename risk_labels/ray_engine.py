@@ -30,6 +30,7 @@ another shared mount on a cluster). docs/SCALE.md has the cluster set-up and mea
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import hashlib
@@ -319,6 +320,7 @@ def run_file_tasks(
     reuse: bool = True,
     address: str | None = None,
     num_cpus: int | None = None,
+    on_done: Callable[[FileStatus], None] | None = None,
 ) -> list[FileStatus]:
     """Run `task(path) -> {"rows": int, "output": str | None, ...}` as one Ray task per file.
 
@@ -326,7 +328,8 @@ def run_file_tasks(
     deaths are retried `max_retries` times by Ray; an exception raised by `task` fails that file
     only (status `failed`, its error in `FileStatus.error`). Returns statuses in `files` order;
     the manifest (if any) is updated as files finish and saved at the end. Ray is started
-    (`connect(address, num_cpus)`) only when some file has to run.
+    (`connect(address, num_cpus)`) only when some file has to run. `on_done(status)` is called on
+    the driver for each file this run finished (e.g. a database writer, issue 10).
     """
     from tqdm import tqdm
 
@@ -346,7 +349,7 @@ def run_file_tasks(
     pending = {remote.remote(task_ref, str(f)): (name, f) for name, f in todo}
     failed = 0
     with tqdm(total=len(files), initial=len(files) - len(todo), desc=desc, unit="file",
-              disable=not progress, dynamic_ncols=True) as bar:
+              disable=not progress, dynamic_ncols=True) as bar, _saved_at_exit(manifest):
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
@@ -364,12 +367,22 @@ def run_file_tasks(
                 if manifest is not None:
                     manifest.record(st)
                     manifest.save(every_s=2.0)
+                if on_done is not None and st.status == "done":
+                    on_done(st)
                 bar.update()
                 if failed:
                     bar.set_postfix_str(f"{failed} failed")
-    if manifest is not None:
-        manifest.save()
     return [statuses[file_key(f)] for f in files]
+
+
+@contextlib.contextmanager
+def _saved_at_exit(manifest: Manifest | None):
+    """Save the manifest however the block ends (an interrupted run keeps what it finished)."""
+    try:
+        yield
+    finally:
+        if manifest is not None:
+            manifest.save()
 
 
 @dataclasses.dataclass
@@ -473,9 +486,15 @@ def label_with_ray(
     num_cpus: int | None = None,
     max_retries: int = 3,
     progress: bool = True,
+    sink: Callable[[Any], None] | None = None,
 ) -> RunSummary:
     """`riskscreen label --engine ray`: the rows of `label_files`, one Parquet file per recording
-    file under `out` (see the module docstring), plus the manifest."""
+    file under `out` (see the module docstring), plus the manifest.
+
+    `sink(result)` gets, on the driver, a `risk_labels.pipeline.FileResult` (source path, its
+    partition read back as `tables`) for each file labelled by this run, like `label_files`'
+    `progress` callback: the hook for `--db` (issue 10's label writer).
+    """
     from risk_labels.config import RiskLabelConfig, config_to_dict
     from risk_labels.pipeline import METRIC_NAMES, parse_metrics
 
@@ -488,6 +507,18 @@ def label_with_ray(
               "registry": None if registry is None else sorted(registry)}
     manifest = Manifest(out, "label", config)
     task = LabelFileTask(out, cfg, names, skip_bad_rows, registry, frames_per_batch)
+    on_done = None if sink is None else (lambda st: sink(_label_result(out, st)))
     statuses = run_file_tasks(files, task, manifest=manifest, max_retries=max_retries, desc="label",
-                              progress=progress, address=address, num_cpus=num_cpus)
+                              progress=progress, address=address, num_cpus=num_cpus, on_done=on_done)
     return RunSummary("label", out, statuses, time.perf_counter() - t0, unit="agent-frames")
+
+
+def _label_result(out: Path, st: FileStatus):
+    """The `FileResult` of a labelled file, its table read back from its partition."""
+    import pyarrow.parquet as pq
+
+    from risk_labels.pipeline import FileResult
+
+    table = pq.read_table(out / st.output)
+    return FileResult(st.source, [table], table.num_rows, int(st.extra.get("skipped_rows", 0)),
+                      int(st.extra.get("recordings", 0)))

@@ -135,7 +135,9 @@ def test_label_on_ray_matches_local_survives_a_killed_worker_and_resumes(ray_ses
     registry["risk"] = dataclasses.replace(registry["risk"], kernel=crash_once_kernel(registry["risk"].kernel,
                                                                                        marker))
     out = tmp_path / "labels"
-    summary = label_with_ray(sorted([*good, bad]), out, registry=registry, max_retries=2, progress=False)
+    sunk = []  # the --db hook: each finished file's rows, on the driver
+    summary = label_with_ray(sorted([*good, bad]), out, registry=registry, max_retries=2, progress=False,
+                             sink=sunk.append)
     assert marker.exists()  # a worker really died mid-file, and its file was retried
     status = {s.name: s for s in summary.statuses}
     assert [s.name for s in summary.failed] == ["DR_BAD_Copy/vehicle_tracks_000"]
@@ -149,6 +151,8 @@ def test_label_on_ray_matches_local_survives_a_killed_worker_and_resumes(ray_ses
     rows = table.drop_columns(["scenario"]).sort_by([("recording", "ascending"), ("track_id", "ascending"),
                                                      ("frame_id", "ascending")])
     assert rows.equals(local)
+    assert sorted(Path(r.path).name for r in sunk) == sorted(f.name for f in good)
+    assert sum(t.num_rows for r in sunk for t in r.tables) == local.num_rows
     manifest = json.loads((out / MANIFEST_NAME).read_text())
     assert manifest["stage"] == "label" and manifest["config_hash"]
     files = manifest["files"]
