@@ -347,7 +347,7 @@ def run_file_tasks(
     remote = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(_run_one)
     task_ref = ray.put(task) if todo else None
     pending = {remote.remote(task_ref, str(f)): (name, f) for name, f in todo}
-    failed = 0
+    failed = rows = 0
     with tqdm(total=len(files), initial=len(files) - len(todo), desc=desc, unit="file",
               disable=not progress, dynamic_ncols=True) as bar, _saved_at_exit(manifest):
         while pending:
@@ -369,9 +369,9 @@ def run_file_tasks(
                     manifest.save(every_s=2.0)
                 if on_done is not None and st.status == "done":
                     on_done(st)
+                rows += st.rows
                 bar.update()
-                if failed:
-                    bar.set_postfix_str(f"{failed} failed")
+                bar.set_postfix_str(f"{rows:,} rows" + (f", {failed} failed" if failed else ""))
     return [statuses[file_key(f)] for f in files]
 
 
@@ -466,10 +466,10 @@ class LabelFileTask:
                 "skipped_rows": result.skipped_rows}
 
 
-def check_out_dir(out: Path) -> None:
+def check_out_dir(out: Path, option: str = "--out") -> None:
     """`out` must be a folder (or not exist yet): Ray outputs are partitioned datasets."""
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file; with --engine ray it names a folder (one Parquet "
+        raise ValueError(f"{option} {out} is a file; with --engine ray it names a folder (one Parquet "
                          "file per recording plus _manifest.json)")
 
 

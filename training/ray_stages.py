@@ -279,7 +279,7 @@ def screen_with_ray(
     t0 = time.perf_counter()
     cfg = cfg or model.cfg
     parts_dir = Path(parts_dir)
-    check_out_dir(parts_dir)
+    check_out_dir(parts_dir, "--parts")
     config = {"model": sha256_file(model.path),
               "model_no_attn": None if no_attn is None else sha256_file(no_attn.path),
               "screen_config": dataclasses.asdict(cfg),
