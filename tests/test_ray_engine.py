@@ -194,20 +194,22 @@ def local_cache(corpus, tmp_path_factory):
 
 
 def test_build_cache_on_ray_writes_the_local_shards(ray_session, corpus, local_cache, tmp_path):
-    from training.ray_stages import build_cache_with_ray
-
     root, good, bad = corpus
     cache = tmp_path / "cache"
-    summary = build_cache_with_ray([root], cache, progress=False)
-    assert [s.name for s in summary.failed] == ["DR_BAD_Copy/vehicle_tracks_000"]
+    result = runner.invoke(app, ["build-cache", str(root), "--cache-dir", str(cache), "--engine", "ray"])
+    assert result.exit_code == 2 and "1 of 3 files failed" in result.output, result.output
+    manifest = json.loads((cache / MANIFEST_NAME).read_text())
+    assert manifest["files"]["DR_BAD_Copy/vehicle_tracks_000"]["status"] == "failed"
     for f in good:
         name = file_key(f).replace("/", "__") + ".npz"
+        entry = manifest["files"][file_key(f)]
+        assert (entry["status"], entry["rows"], entry["output"]) == ("done", 9, name)
         with np.load(local_cache / name) as a, np.load(cache / name) as b:
             assert sorted(a.files) == sorted(b.files)
             for key in a.files:
                 np.testing.assert_array_equal(a[key], b[key], err_msg=key)
-    again = build_cache_with_ray([root], cache, progress=False)
-    assert sorted(s.status for s in again.statuses) == ["failed", "reused", "reused"]
+    again = runner.invoke(app, ["build-cache", str(root), "--cache-dir", str(cache), "--engine", "ray"])
+    assert "0 done, 2 already done (skipped), 1 failed" in again.output, again.output
 
 
 def crash_once_actor(marker: Path):
