@@ -94,7 +94,7 @@ def label(
         try:
             summary = ray_engine.label_with_ray(files, out, cfg, names, skip_bad_rows=skip_bad_rows,
                                                 address=ray_address, num_cpus=workers, max_retries=retries)
-        except (ValueError, ImportError) as exc:
+        except (ValueError, ImportError, ConnectionError) as exc:
             raise fail(str(exc)) from None
         return ray_engine.finish_cli(summary)
     started = time.perf_counter()

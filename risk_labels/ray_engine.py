@@ -70,6 +70,10 @@ class RayUnavailableError(ImportError):
     """Ray is not installed: the `ray` extra is optional."""
 
 
+class RayConnectError(ConnectionError):
+    """The Ray cluster at --ray-address cannot be joined (or a local Ray cannot start)."""
+
+
 def require_ray():
     """The `ray` module, or RayUnavailableError saying how to install it."""
     try:
@@ -89,10 +93,14 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
     ray = require_ray()
     if ray.is_initialized():
         return False
-    if address:
-        ray.init(address=address, log_to_driver=True)
-    else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+    try:
+        if address:
+            ray.init(address=address, log_to_driver=True)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+    except Exception as exc:  # Ray raises ConnectionError, RuntimeError, ValueError here
+        where = f"join the Ray cluster at --ray-address {address}" if address else "start a local Ray"
+        raise RayConnectError(f"cannot {where} ({type(exc).__name__}: {exc})") from None
     return True
 
 

@@ -77,7 +77,7 @@ def build_cache_command(
             summary = build_cache_with_ray(paths, cache_dir, risk_cfg, feat_cfg, labels_parquet=labels,
                                            maps_dir=maps, force=force, address=ray_address,
                                            num_cpus=workers, max_retries=retries)
-        except (ValueError, FileNotFoundError, ImportError) as exc:
+        except (ValueError, FileNotFoundError, ImportError, ConnectionError) as exc:
             raise fail(str(exc)) from None
         return finish_cli(summary)
     started = time.perf_counter()

@@ -246,7 +246,7 @@ class _Pending:
     status: FileStatus
     expected: int
     parts: list = dataclasses.field(default_factory=list)
-    got: int = 0
+    seen: set[int] = dataclasses.field(default_factory=set)  # window indices received
 
 
 def screen_with_ray(
@@ -288,6 +288,7 @@ def screen_with_ray(
     manifest = Manifest(parts_dir, "screen", config)
     files = list(files)
     names = [file_key(f) for f in files]
+    position = {n: i for i, n in enumerate(names)}
     statuses: dict[str, FileStatus] = {}
     todo = []
     for f in files:
@@ -308,7 +309,7 @@ def screen_with_ray(
             statuses[st.name] = st
             if st.status == "failed":
                 continue
-            fi = names.index(st.name)
+            fi = position[st.name]
             shard, indices = st.output, st.extra.pop("indices")
             st.output, st.extra = partition_path(st.name), {"shard": shard}
             (parts_dir / st.output).parent.mkdir(parents=True, exist_ok=True)
@@ -363,21 +364,19 @@ def _score(plan, pending, finish, model, no_attn, cfg, actors, actor_cls, progre
         fn_constructor_kwargs={"model_path": str(model.path),
                                "no_attn_path": None if no_attn is None else str(no_attn.path), "cfg": cfg},
     )
-    seen: set[tuple[int, int]] = set()
     with tqdm(total=total, desc="screen", unit="window", disable=not progress, dynamic_ncols=True) as bar:
         try:
             for out in ds.iter_batches(batch_size=None, batch_format="pyarrow"):
                 file_col = out.column("file").to_numpy()
-                keys = set(zip(file_col.tolist(), out.column("index").to_pylist(), strict=True))
-                if keys & seen or len(keys) != out.num_rows:
-                    raise RuntimeError("Ray Data returned a window twice")
-                seen |= keys
                 for fi in np.unique(file_col).tolist():
-                    p = pending[fi]
                     part = out.filter(np.asarray(file_col == fi))
+                    idx = set(part.column("index").to_pylist())
+                    p = pending.get(fi)
+                    if p is None or len(idx) != part.num_rows or idx & p.seen:
+                        raise RuntimeError(f"Ray Data returned a window of file {fi} twice")
                     p.parts.append(part)
-                    p.got += part.num_rows
-                    if p.got == p.expected:
+                    p.seen |= idx
+                    if len(p.seen) == p.expected:
                         finish(fi)
                 bar.update(out.num_rows)
                 bar.set_postfix_str(f"{len(pending)} files open")

@@ -119,7 +119,7 @@ def screen_command(
                                             parts or out.with_name(f"{out.stem}_parts"), maps_dir=maps,
                                             labels_table=labels, keep_names=keep_names, address=ray_address,
                                             num_cpus=workers, max_retries=retries)
-        except (ValueError, ImportError) as exc:
+        except (ValueError, ImportError, ConnectionError) as exc:
             raise fail(str(exc)) from None
         echo_summary(summary)
     else:
