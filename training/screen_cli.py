@@ -122,6 +122,7 @@ def screen_command(
         except (ValueError, ImportError, ConnectionError) as exc:
             raise fail(str(exc)) from None
         echo_summary(summary)
+        files = [Path(s.source) for s in summary.statuses if s.status != "failed"]
     else:
         try:
             shards = window_shards(files, cache_dir, scorer.feature_cfg, maps_dir=maps, labels_table=labels,
