@@ -15,6 +15,7 @@ from risk_labels.cli_common import (
     load_stage_config,
     require_inputs,
 )
+from risk_labels.ray_engine import ENGINE_HELP, RAY_ADDRESS_HELP, RETRIES_HELP, Engine
 
 
 def build_cache_command(
@@ -59,6 +60,9 @@ def build_cache_command(
     ),
     force: bool = typer.Option(False, "--force", help="Rebuild shards even when they are up to date."),
     require_maps: bool = typer.Option(False, "--require-maps", help=REQUIRE_MAPS_HELP),
+    engine: Engine = typer.Option(Engine.local, "--engine", help=ENGINE_HELP),
+    ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
+    retries: int = typer.Option(3, "--retries", min=0, help=RETRIES_HELP),
 ) -> None:
     """Build the window cache that `riskscreen train` reads.
 
@@ -74,6 +78,17 @@ def build_cache_command(
     risk_cfg = load_stage_config(RiskLabelConfig, config)
     feat_cfg = load_stage_config(FeatureConfig, feature_config)
     require_inputs(paths, maps=maps, labels=labels)
+    if engine is Engine.ray:
+        from risk_labels.ray_engine import finish_cli
+        from training.ray_stages import build_cache_with_ray
+
+        try:
+            summary = build_cache_with_ray(paths, cache_dir, risk_cfg, feat_cfg, labels_parquet=labels,
+                                           maps_dir=maps, force=force, address=ray_address,
+                                           num_cpus=workers, max_retries=retries)
+        except (ValueError, FileNotFoundError, ImportError, ConnectionError) as exc:
+            raise fail(str(exc)) from None
+        return finish_cli(summary)
     started = time.perf_counter()
     try:
         check_maps(scenarios_without_map(recording_files(paths), maps), require_maps)

@@ -11,6 +11,7 @@ from pathlib import Path
 import typer
 
 from risk_labels.cli_common import RECORDING_PATHS_HELP, REQUIRE_MAPS_HELP, check_maps, fail, require_inputs
+from risk_labels.ray_engine import ENGINE_HELP, RAY_ADDRESS_HELP, RETRIES_HELP, Engine
 from store.cli import DB_HELP, FROM_DB_HELP, catalogue_files, check_db
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "model" / "bundled" / "riskscreen-small.onnx"
@@ -71,11 +72,23 @@ def screen_command(
     require_maps: bool = typer.Option(False, "--require-maps", help=REQUIRE_MAPS_HELP),
     db: str | None = typer.Option(None, "--db", envvar="RISKSCREEN_DB", help=DB_HELP, show_default=False),
     from_db: str | None = typer.Option(None, "--from-db", help=FROM_DB_HELP, show_default=False),
+    engine: Engine = typer.Option(Engine.local, "--engine", help=ENGINE_HELP),
+    ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
+    retries: int = typer.Option(3, "--retries", min=0, help=RETRIES_HELP),
+    parts: Path | None = typer.Option(None, "--parts", help="With --engine ray: folder of the per-recording "
+                                      "partitions and manifest (default: <out stem>_parts beside --out)."),
 ) -> None:
     """Rank windows by predicted risk (see SCREEN_HELP)."""
     from risk_labels.recordings import find_recording_files, recording_name
     from training.cache import maps_missing_in_shards, recording_file, scenarios_without_map
-    from training.screen import OnnxScreener, ScreenConfig, ScreenJob, screen_metadata, window_shards
+    from training.screen import (
+        OnnxScreener,
+        ScreenConfig,
+        ScreenJob,
+        screen_metadata,
+        screen_stream,
+        window_shards,
+    )
 
     try:
         cfg = ScreenConfig(aggregation=aggregation, top_k_agents=top_k, batch_size=batch_size,
@@ -115,15 +128,35 @@ def screen_command(
                     err=True, fg="yellow")
     try:
         check_maps(scenarios_without_map(files, maps), require_maps)
-        shards = window_shards(files, cache_dir, scorer.feature_cfg, maps_dir=maps, labels_table=labels,
-                               workers=workers)
     except (FileNotFoundError, ValueError) as exc:
         raise fail(str(exc)) from None
     job = ScreenJob(model=str(model), extra={k: str(v) for k, v in extra_paths.items()}, cfg=cfg,
                     keep=None if keep_names is None else frozenset(keep_names))
-    no_map = maps_missing_in_shards(s for s, _ in shards)
+    if engine is Engine.ray:
+        from risk_labels.ray_engine import echo_summary
+        from training.ray_stages import screen_with_ray
+
+        try:
+            cols, summary = screen_with_ray(files, cache_dir, scorer, extra, cfg,
+                                            parts or out.with_name(f"{out.stem}_parts"), maps_dir=maps,
+                                            labels_table=labels, keep_names=keep_names, address=ray_address,
+                                            num_cpus=workers, max_retries=retries)
+        except (ValueError, ImportError, ConnectionError) as exc:
+            raise fail(str(exc)) from None
+        echo_summary(summary)
+        files = [Path(s.source) for s in summary.statuses if s.status != "failed"]
+        batches = iter([(cols, 0)] if cols else [])
+        no_map: list[str] = []
+    else:
+        try:
+            shards = window_shards(files, cache_dir, scorer.feature_cfg, maps_dir=maps, labels_table=labels,
+                                   workers=workers)
+        except (FileNotFoundError, ValueError) as exc:
+            raise fail(str(exc)) from None
+        no_map = maps_missing_in_shards(s for s, _ in shards)
+        batches = screen_stream(shards, job)
     meta = screen_metadata(scorer, extra, cfg, paths, overlap, no_map)
-    n, pos, rejected, nan_scores = _stream_to_table(shards, job, out, meta, db, files)
+    n, pos, rejected, nan_scores = _stream_to_table(batches, job, out, meta, db, files)
     if rejected:
         typer.secho(f"Warning: {rejected} windows rejected by the feature builder (scored NaN, ranked last "
                     "by the report)", err=True, fg="yellow")
@@ -133,19 +166,24 @@ def screen_command(
     typer.echo(f"{n} windows from {len(files)} files, {pos} positive ({pos / n:.1%}) -> {out}")
     if report is not None:
         report_command(out, report, model=model, cache_dir=cache_dir)
+    if summary is not None:
+        from risk_labels.ray_engine import exit_on_failures
+
+        exit_on_failures(summary)
 
 
-def _stream_to_table(shards, job, out: Path, meta: dict, db: str | None, files: list[Path]
+def _stream_to_table(batches, job, out: Path, meta: dict, db: str | None, files: list[Path]
                      ) -> tuple[int, int, int, int]:
-    """Score every shard (in job.cfg.workers processes) and hand each shard's rows, as they come,
-    to the Parquet writer and (with --db) the database writer; then rank both.
+    """Hand each (rows, rejected) batch, as it comes (`screen_stream`: one per shard, scored in
+    job.cfg.workers processes; Ray: the gathered rows), to the Parquet writer and (with --db) the
+    database writer; then rank both.
 
     Returns (windows, positives, rejected windows, NaN scores); fails with exit 2 and no output
     file when there is no window at all.
     """
     import numpy as np
 
-    from training.screen import EXTRA_MODELS, RANKED_COLUMNS, RankedWriter, screen_stream
+    from training.screen import EXTRA_MODELS, RANKED_COLUMNS, RankedWriter
 
     writer = RankedWriter(out, [*RANKED_COLUMNS, *[c for c in EXTRA_MODELS if c in job.extra]])
     sink = None
@@ -155,7 +193,7 @@ def _stream_to_table(shards, job, out: Path, meta: dict, db: str | None, files: 
         sink = ScreenSink(db, meta, files)
     n = pos = rejected = nan_scores = 0
     try:
-        for cols, bad in screen_stream(shards, job):
+        for cols, bad in batches:
             writer.add(cols)
             if sink is not None:
                 sink.write(cols)
