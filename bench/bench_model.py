@@ -1,7 +1,12 @@
 """Forward time per segment at batch 1 and batch 32: torch eager against onnxruntime, same run.
 
     python bench/bench_model.py [--preset small] [--agents 16] [--polylines 48] [--repeats 15]
-                                [--threads 1] [--onnx PATH]
+                                [--threads 1] [--onnx PATH] [--reference OLD.onnx]
+
+With --onnx the exported model is timed instead of a fresh untrained export of --preset; with
+--reference another exported model (e.g. the previous bundled one: `git show
+0d99d02:model/bundled/riskscreen-small.onnx > old.onnx`) is timed on the same inputs in the same
+run, alternating repeat by repeat, and the cost ratio new / reference is printed.
 
 Inputs are real-shaped (FeatureConfig H, P; a typical INTERACTION window has ~10-30 agents and
 ~30-60 map polylines), with padding masks. Prints the median of `repeats` timed runs (after
@@ -94,6 +99,8 @@ def main() -> None:
     ap.add_argument("--polylines", type=int, default=48, help="padded polyline axis M")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--threads", type=int, default=1, help="torch and onnxruntime intra-op threads")
+    ap.add_argument("--onnx", type=Path, help="time this exported model (default: export --preset)")
+    ap.add_argument("--reference", type=Path, help="another exported model timed on the same inputs")
     ap.add_argument("--memory-child", choices=("torch", "onnxruntime"), help=argparse.SUPPRESS)
     ap.add_argument("--onnx-file", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -105,16 +112,20 @@ def main() -> None:
     torch.manual_seed(0)
     model = RiskPredictor(model_config_for(TrainConfig(preset=args.preset), fcfg)).eval()
     tmp = tempfile.TemporaryDirectory()
-    t0 = time.perf_counter()
-    path = export_onnx(
-        model,
-        Path(tmp.name) / "bench.onnx",
-        preset=args.preset,
-        feature_config=feature_config_dict(fcfg),
-        write_card=False,
-    )
-    print(f"export: {time.perf_counter() - t0:.1f} s, {path.stat().st_size / 1e6:.2f} MB")
+    if args.onnx is not None:  # (the torch rows still time an untrained model of --preset)
+        path = args.onnx
+    else:
+        t0 = time.perf_counter()
+        path = export_onnx(
+            model,
+            Path(tmp.name) / "bench.onnx",
+            preset=args.preset,
+            feature_config=feature_config_dict(fcfg),
+            write_card=False,
+        )
+        print(f"export: {time.perf_counter() - t0:.1f} s, {path.stat().st_size / 1e6:.2f} MB")
     session = onnx_session(path, threads=args.threads)
+    reference = onnx_session(args.reference, threads=args.threads) if args.reference else None
     n_params = sum(p.numel() for p in model.parameters())
     print(
         f"preset {args.preset} ({n_params / 1e3:.0f} k parameters), N={args.agents}, M={args.polylines}, "
@@ -146,6 +157,22 @@ def main() -> None:
         t_torch = median_seconds(run_torch, args.repeats) / batch
         t_ort = median_seconds(run_ort, args.repeats) / batch
         print(f"{batch:>5} | {t_torch * 1e3:>12.3f} | {t_ort * 1e3:>13.3f} | {t_ort / t_torch:>9.2f}")
+        if reference is not None:
+            ratios, ref_times, new_times = [], [], []
+            for _ in range(3):
+                run_onnx(reference, f), run_onnx(session, f)
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                run_onnx(reference, f)
+                t1 = time.perf_counter()
+                run_onnx(session, f)
+                t2 = time.perf_counter()
+                ref_times.append(t1 - t0)
+                new_times.append(t2 - t1)
+                ratios.append((t2 - t1) / (t1 - t0))
+            print(f"      reference {args.reference.name}: {statistics.median(ref_times) / batch * 1e3:.3f} "
+                  f"ms/seg, this model {statistics.median(new_times) / batch * 1e3:.3f} ms/seg, "
+                  f"cost ratio (median of per-repeat ratios) {statistics.median(ratios):.2f}")
     print("peak resident memory of a fresh process that runs one batch-32 forward (VmHWM):")
     for backend in ("torch", "onnxruntime"):
         cmd = [
