@@ -54,11 +54,14 @@ def _check_parity(model: RiskPredictor, session) -> None:
         got = run_onnx(session, f)
         with torch.no_grad():
             ref = {k: v.numpy() for k, v in model(**{k: torch.from_numpy(v) for k, v in f.items()}).items()}
-        for name in OUTPUT_NAMES:
+        assert set(got) == set(ref)
+        for name in ref:
             assert got[name].shape == ref[name].shape, name
             assert np.isfinite(got[name]).all(), name
         mask = f["agent_mask"]
-        for name in ("traj", "risk"):
+        for name in ("traj", "risk", "conflict_logit"):
+            if name not in ref:  # a model without a conflict head
+                continue
             err = np.abs(got[name] - ref[name])[mask].max() if mask.any() else 0.0
             assert err <= 1e-4, (name, (b, n, m), err)
         scenes = mask.any(1)
@@ -67,6 +70,7 @@ def _check_parity(model: RiskPredictor, session) -> None:
 
 
 def test_onnx_matches_torch_with_padding(tiny: Path) -> None:
+    assert [o.name for o in onnx_session(tiny).get_outputs()] == list(OUTPUT_NAMES)  # conflict_logit too
     _check_parity(_torch_model_like_tiny(0), onnx_session(tiny))
 
 
@@ -161,3 +165,38 @@ def test_evaluation_through_onnx_equals_torch(tiny: Path) -> None:
                     group,
                     metric,
                 )
+
+
+def test_without_conflict_head_exports_no_conflict_output(tmp_path: Path) -> None:
+    from model.features import FeatureConfig, feature_config_dict
+
+    torch.manual_seed(3)
+    model = RiskPredictor(preset_config("tiny", use_conflict_head=False)).eval()
+    path = export_onnx(model, tmp_path / "noconflict.onnx", preset="tiny", write_card=True,
+                       feature_config=feature_config_dict(FeatureConfig()))
+    names = [o.name for o in onnx_session(path).get_outputs()]
+    assert names == ["traj", "risk", "mode_logits"]
+    assert json.loads((tmp_path / "noconflict.card.json").read_text())["outputs"] == names
+    _check_parity(model, onnx_session(path))
+
+
+def test_combiner_and_training_recordings_travel_in_the_metadata(tiny: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from model.export import update_metadata
+    from model.fusion import FUSION_FEATURES, Combiner, combiner_from_metadata
+
+    path = tmp_path / "m.onnx"
+    shutil.copyfile(tiny, path)
+    shutil.copyfile(tiny.with_name("tiny.card.json"), tmp_path / "m.card.json")
+    before = sha256_file(path)
+    comb = Combiner(features=FUSION_FEATURES, mean=(0.0,) * 5, scale=(1.0,) * 5, weights=(0.5,) * 5,
+                    bias=-2.0, fitted_on="test windows")
+    update_metadata(path, {"combiner": comb.to_json(), "training_recordings": json.dumps(["S/a", "S/b"])},
+                    {"combiner": dataclasses.asdict(comb)})
+    meta = read_metadata(path)
+    assert combiner_from_metadata(meta) == comb and json.loads(meta["training_recordings"]) == ["S/a", "S/b"]
+    card = json.loads((tmp_path / "m.card.json").read_text())
+    assert card["sha256"] == sha256_file(path) != before
+    assert card["combiner"]["fitted_on"] == "test windows"
+    assert "Fused scenario score" in (tmp_path / "m.card.md").read_text()
