@@ -5,9 +5,7 @@ preset, model and feature config JSON, version, training data, metrics), so a mo
 self-describing. The dynamo exporter is used (no silent fallback to TorchScript): if it fails the
 model has to be fixed. Batch, agent and polyline axes are dynamic.
 
-Checkpoint format (written by `training.train`, read here): a `torch.save` dict with keys
-`model_state`, `model_config` (dict), `preset` (str), `feature_config` (dict), `training_data`
-(str), `metrics` (dict), plus training state (`step`, `epoch`, `optimizer`, ...).
+Checkpoint format (written by `training.train`, read here): `model.checkpoint` (the one schema).
 """
 
 from __future__ import annotations
@@ -297,14 +295,11 @@ def read_metadata(onnx_path: str | Path) -> dict[str, str]:
 
 
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[RiskPredictor, dict[str, Any]]:
-    """Model (eval mode) and the raw checkpoint dict; clear error when the file is not a checkpoint."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    missing = [k for k in ("model_state", "model_config") if not isinstance(ckpt, dict) or k not in ckpt]
-    if missing:
-        raise ValueError(f"{path}: not a riskscreen checkpoint (missing {', '.join(missing)})")
+    """Model (eval mode) and the raw checkpoint dict (`model.checkpoint` schema); clear error when
+    the file is not a checkpoint."""
+    from model.checkpoint import read_checkpoint
+
+    ckpt = read_checkpoint(path, map_location)
     model = RiskPredictor(ModelConfig(**ckpt["model_config"]))
     model.load_state_dict(ckpt["model_state"])
     return model.eval(), ckpt

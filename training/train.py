@@ -136,6 +136,120 @@ def _write_metrics_row(path: Path, row: dict[str, Any]) -> None:
         w.writerow({k: row.get(k, "") for k in METRICS_FIELDS})
 
 
+class _Run:
+    """One training run's state (model, optimiser, step, time budget, best dev FDE) and its steps:
+    restore, train one epoch, validate, checkpoint."""
+
+    def __init__(self, cfg: TrainConfig, feature_cfg: FeatureConfig, out: Path, n_train: int,
+                 max_steps: int | None, info: dict[str, Any]) -> None:
+        self.cfg, self.feature_cfg, self.out, self.info = cfg, feature_cfg, out, info
+        torch.set_num_threads(max(1, cfg.num_threads))
+        seed_everything(cfg.seed)
+        self.device = pick_device(cfg.device)
+        self.mcfg = model_config_for(cfg, feature_cfg)
+        self.model = RiskPredictor(self.mcfg).to(self.device)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.planned = max(1, math.ceil(n_train / cfg.batch_size) * cfg.epochs)
+        if max_steps is not None:
+            self.planned = min(self.planned, max_steps)
+        self.budget_s = cfg.max_minutes * 60.0
+        self.step, self.start_epoch, self.elapsed, self.best_fde = 0, 0, 0.0, math.inf
+        self.last_path, self.best_path = out / "last.pt", out / "best.pt"
+        self.last_metrics: dict[str, float] = {}
+        self.lr = cfg.lr * lr_factor(self.progress(), cfg.warmup_fraction, cfg.min_lr_ratio)
+
+    def restore(self) -> None:
+        """`--resume`: continue the schedule, step counter and RNG of OUT/last.pt."""
+        from model.checkpoint import read_checkpoint
+
+        if not self.last_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint {self.last_path}")
+        ckpt = read_checkpoint(self.last_path, map_location=str(self.device), need_resume=True)
+        if ckpt["model_config"] != dataclasses.asdict(self.mcfg):
+            raise ValueError(f"--resume: {self.last_path} was trained with a different model config")
+        self.model.load_state_dict(ckpt["model_state"])
+        self.opt.load_state_dict(ckpt["optimizer"])
+        self.step, self.start_epoch = int(ckpt["step"]), int(ckpt["epoch"])
+        self.elapsed, self.best_fde = float(ckpt["elapsed_seconds"]), float(ckpt.get("best_fde", math.inf))
+        self.last_metrics = dict(ckpt.get("metrics", {}))
+        torch.set_rng_state(ckpt["torch_rng"].cpu())
+
+    def progress(self) -> float:
+        """Schedule progress: the larger of steps / planned and elapsed / budget."""
+        p = self.step / self.planned
+        if self.budget_s > 0:
+            p = max(p, self.elapsed / self.budget_s)
+        return p
+
+    def out_of_budget(self) -> bool:
+        return (self.budget_s > 0 and self.elapsed >= self.budget_s) or self.step >= self.planned
+
+    def save(self, path: Path, epoch: int) -> None:
+        from model.checkpoint import make_checkpoint
+
+        torch.save(make_checkpoint(
+            model_state=self.model.state_dict(), model_config=dataclasses.asdict(self.mcfg),
+            preset=self.cfg.preset, feature_config=feature_config_dict(self.feature_cfg),
+            train_config=dataclasses.asdict(self.cfg), optimizer=self.opt.state_dict(), step=self.step,
+            epoch=epoch, elapsed_seconds=self.elapsed, best_fde=self.best_fde, metrics=self.last_metrics,
+            torch_rng=torch.get_rng_state(), **self.info,
+        ), path)
+
+    def train_epoch(self, windows: list[Window], epoch: int, progress: bool) -> tuple[dict[str, float], int]:
+        """One pass over the shuffled training windows: (summed loss parts, batches), skipped count."""
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        self.model.train()
+        loader = make_loader(windows, self.feature_cfg, cfg.batch_size, shuffle=True,
+                             seed=cfg.seed * 1000 + epoch, agent_bucket=cfg.agent_bucket,
+                             polyline_bucket=cfg.polyline_bucket)
+        sums = {"total": 0.0, "traj": 0.0, "risk": 0.0, "mode": 0.0, "conflict": 0.0, "batches": 0}
+        skipped = 0
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=not progress,
+                   leave=False)
+        t_last = time.perf_counter()
+        for batch in bar:
+            self.lr = cfg.lr * lr_factor(self.progress(), cfg.warmup_fraction, cfg.min_lr_ratio)
+            for g in self.opt.param_groups:
+                g["lr"] = self.lr
+            batch = to_device(batch, self.device)
+            parts = wta_loss(self.model(**{k: batch[k] for k in INPUT_NAMES}), batch, cfg.loss)
+            if not torch.isfinite(parts["total"]):  # never let one bad batch poison the weights
+                skipped += 1
+                tqdm.write(f"step {self.step}: non-finite loss, batch of {batch['recording'][:3]}... skipped")
+                continue
+            self.opt.zero_grad(set_to_none=True)
+            parts["total"].backward()
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+            self.opt.step()
+            self.step += 1
+            sums["batches"] += 1
+            for k in ("total", "traj", "risk", "mode", "conflict"):
+                sums[k] += float(parts[k].detach())
+            now = time.perf_counter()
+            self.elapsed += now - t_last
+            t_last = now
+            if self.step % cfg.log_every == 0:
+                bar.set_postfix(loss=f"{sums['total'] / sums['batches']:.3f}", lr=f"{self.lr:.2e}")
+            if self.out_of_budget():
+                break
+        bar.close()
+        return sums, skipped
+
+    def validate(self, windows: list[Window], progress: bool) -> dict[str, float]:
+        """Dev metrics of the current weights (NaN without dev windows)."""
+        cfg = self.cfg
+        val = (evaluate_batches(self.model, windows, self.feature_cfg, cfg.batch_size, self.device, cfg.loss,
+                                agent_bucket=cfg.agent_bucket, polyline_bucket=cfg.polyline_bucket,
+                                progress=progress) if windows else {})
+        overall = val.get("overall", {})
+        names = {"val_minJointADE": "minJointADE", "val_minJointFDE": "minJointFDE",
+                 "val_risk_mae": "risk_mae", "val_risk_spearman": "risk_spearman",
+                 "val_conflict_auc": "conflict_auc", "val_conflict_ap": "conflict_ap", "val_loss": "loss"}
+        return {k: overall.get(v, math.nan) for k, v in names.items()}
+
+
 def train(
     train_windows: list[Window],
     val_windows: list[Window],
@@ -150,169 +264,49 @@ def train(
     max_steps: int | None = None,
     training_recordings: list[str] | None = None,
 ) -> TrainResult:
-    """Train and validate; checkpoints `last.pt` (every epoch) and `best.pt` (lowest val FDE)
-    plus `metrics.csv` under `out_dir`. `max_steps` caps optimiser steps (tests)."""
+    """Train and validate; checkpoints `last.pt` (every epoch) and `best.pt` (lowest dev FDE)
+    plus `metrics.csv` under `out_dir`. `val_windows` are the dev windows (training.splits).
+    `max_steps` caps optimiser steps (tests)."""
     from tqdm import tqdm
 
     if not train_windows:
         raise ValueError("no training windows (is the cache empty, or every file held out?)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, cfg.num_threads))
-    seed_everything(cfg.seed)
-    device = pick_device(cfg.device)
-    mcfg = model_config_for(cfg, feature_cfg)
-    model = RiskPredictor(mcfg).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps_per_epoch = math.ceil(len(train_windows) / cfg.batch_size)
-    planned = max(1, steps_per_epoch * cfg.epochs)
-    if max_steps is not None:
-        planned = min(planned, max_steps)
-    budget_s = cfg.max_minutes * 60.0
-    step, start_epoch, elapsed, best_fde = 0, 0, 0.0, math.inf
-    last_path, best_path = out / "last.pt", out / "best.pt"
-    last_metrics: dict[str, float] = {}
+    info = {"training_data": training_data, "training_recordings": list(training_recordings or []),
+            "command": command}
+    run = _Run(cfg, feature_cfg, out, len(train_windows), max_steps, info)
     if resume:
-        if not last_path.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint {last_path}")
-        ckpt = torch.load(last_path, map_location=device, weights_only=False)
-        if ckpt["model_config"] != dataclasses.asdict(mcfg):
-            raise ValueError(f"--resume: {last_path} was trained with a different model config")
-        model.load_state_dict(ckpt["model_state"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step, start_epoch = int(ckpt["step"]), int(ckpt["epoch"])
-        elapsed, best_fde = float(ckpt["elapsed_seconds"]), float(ckpt.get("best_fde", math.inf))
-        last_metrics = dict(ckpt.get("metrics", {}))
-        torch.set_rng_state(ckpt["torch_rng"].cpu())
-
-    def progress_now() -> float:
-        p = step / planned
-        if budget_s > 0:
-            p = max(p, elapsed / budget_s)
-        return p
-
-    def checkpoint(path: Path, epoch: int, metrics: dict[str, float]) -> None:
-        torch.save(
-            {
-                "model_state": model.state_dict(),
-                "model_config": dataclasses.asdict(mcfg),
-                "preset": cfg.preset,
-                "feature_config": feature_config_dict(feature_cfg),
-                "train_config": dataclasses.asdict(cfg),
-                "optimizer": opt.state_dict(),
-                "step": step,
-                "epoch": epoch,
-                "elapsed_seconds": elapsed,
-                "best_fde": best_fde,
-                "metrics": metrics,
-                "training_data": training_data,
-                "training_recordings": list(training_recordings or []),
-                "command": command,
-                "torch_rng": torch.get_rng_state(),
-            },
-            path,
-        )
-
-    def out_of_budget() -> bool:
-        return (budget_s > 0 and elapsed >= budget_s) or step >= planned
-
-    lr = cfg.lr * lr_factor(progress_now(), cfg.warmup_fraction, cfg.min_lr_ratio)
-    epochs_done = start_epoch
-    for epoch in range(start_epoch, cfg.epochs):
-        if out_of_budget():
+        run.restore()
+    epochs_done = run.start_epoch
+    for epoch in range(run.start_epoch, cfg.epochs):
+        if run.out_of_budget():
             break
-        model.train()
         t0 = time.perf_counter()
-        loader = make_loader(
-            train_windows,
-            feature_cfg,
-            cfg.batch_size,
-            shuffle=True,
-            seed=cfg.seed * 1000 + epoch,
-            agent_bucket=cfg.agent_bucket,
-            polyline_bucket=cfg.polyline_bucket,
-        )
-        sums = {"total": 0.0, "traj": 0.0, "risk": 0.0, "mode": 0.0, "conflict": 0.0}
-        n_batches = skipped = 0
-        bar = tqdm(
-            loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=not progress, leave=False
-        )
-        t_last = time.perf_counter()
-        for batch in bar:
-            lr = cfg.lr * lr_factor(progress_now(), cfg.warmup_fraction, cfg.min_lr_ratio)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            batch = to_device(batch, device)
-            outputs = model(**{k: batch[k] for k in INPUT_NAMES})
-            parts = wta_loss(outputs, batch, cfg.loss)
-            if not torch.isfinite(parts["total"]):  # never let one bad batch poison the weights
-                skipped += 1
-                tqdm.write(f"step {step}: non-finite loss, batch of {batch['recording'][:3]}... skipped")
-                continue
-            opt.zero_grad(set_to_none=True)
-            parts["total"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            step += 1
-            n_batches += 1
-            for k in sums:
-                sums[k] += float(parts[k].detach())
-            now = time.perf_counter()
-            elapsed += now - t_last
-            t_last = now
-            if step % cfg.log_every == 0:
-                bar.set_postfix(loss=f"{sums['total'] / n_batches:.3f}", lr=f"{lr:.2e}")
-            if out_of_budget():
-                break
-        bar.close()
-        val = (
-            evaluate_batches(
-                model,
-                val_windows,
-                feature_cfg,
-                cfg.batch_size,
-                device,
-                cfg.loss,
-                agent_bucket=cfg.agent_bucket,
-                polyline_bucket=cfg.polyline_bucket,
-                progress=progress,
-            )
-            if val_windows
-            else {}
-        )
-        overall = val.get("overall", {})
-        metrics = {
-            "val_minJointADE": overall.get("minJointADE", math.nan),
-            "val_minJointFDE": overall.get("minJointFDE", math.nan),
-            "val_risk_mae": overall.get("risk_mae", math.nan),
-            "val_risk_spearman": overall.get("risk_spearman", math.nan),
-            "val_conflict_auc": overall.get("conflict_auc", math.nan),
-            "val_conflict_ap": overall.get("conflict_ap", math.nan),
-            "val_loss": overall.get("loss", math.nan),
-        }
+        sums, skipped = run.train_epoch(train_windows, epoch, progress)
+        metrics = run.validate(val_windows, progress)
+        n_batches = max(sums.pop("batches"), 1)
         row = {
-            "epoch": epoch + 1,
-            "step": step,
-            "lr": lr,
-            "epoch_seconds": round(time.perf_counter() - t0, 2),
-            "elapsed_seconds": round(elapsed, 2),
+            "epoch": epoch + 1, "step": run.step, "lr": run.lr,
+            "epoch_seconds": round(time.perf_counter() - t0, 2), "elapsed_seconds": round(run.elapsed, 2),
             "skipped_batches": skipped,
-            **{f"train_{k if k != 'total' else 'loss'}": v / max(n_batches, 1) for k, v in sums.items()},
+            **{f"train_{k if k != 'total' else 'loss'}": v / n_batches for k, v in sums.items()},
             **metrics,
         }
         _write_metrics_row(out / "metrics.csv", row)
-        last_metrics = {k: float(v) for k, v in row.items() if isinstance(v, int | float)}
+        run.last_metrics = {k: float(v) for k, v in row.items() if isinstance(v, int | float)}
         fde = metrics["val_minJointFDE"]
-        if not val_windows or (math.isfinite(fde) and fde < best_fde) or not best_path.exists():
-            best_fde = fde if math.isfinite(fde) else best_fde
-            checkpoint(best_path, epoch + 1, last_metrics)
-        checkpoint(last_path, epoch + 1, last_metrics)
+        if not val_windows or (math.isfinite(fde) and fde < run.best_fde) or not run.best_path.exists():
+            run.best_fde = fde if math.isfinite(fde) else run.best_fde
+            run.save(run.best_path, epoch + 1)
+        run.save(run.last_path, epoch + 1)
         epochs_done = epoch + 1
         if progress:
             tqdm.write(
-                f"epoch {epoch + 1}: train loss {row['train_loss']:.4f}, val minJointADE "
+                f"epoch {epoch + 1}: train loss {row['train_loss']:.4f}, dev minJointADE "
                 f"{metrics['val_minJointADE']:.3f} m, minJointFDE {metrics['val_minJointFDE']:.3f} m, "
                 f"risk MAE {metrics['val_risk_mae']:.4f}, conflict AUC {metrics['val_conflict_auc']:.3f} "
                 f"AP {metrics['val_conflict_ap']:.3f}, {row['epoch_seconds']:.0f} s"
             )
-    return TrainResult(out, last_path, best_path, step, epochs_done, last_metrics, elapsed)
+    return TrainResult(out, run.last_path, run.best_path, run.step, epochs_done, run.last_metrics,
+                       run.elapsed)
