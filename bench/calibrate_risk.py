@@ -13,6 +13,7 @@ constants and of the winner on both, and the winner as TOML for `risk_labels/con
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -64,7 +65,11 @@ def main() -> None:
     ap.add_argument("--local", type=int, default=30, help="DRF candidates drawn around the best so far")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--config", type=Path, help="TOML of the starting RiskLabelConfig (default: code)")
+    ap.add_argument("--one-at-a-time", metavar="SPEC", help="no search: score the configured constants and "
+                    "one-at-a-time changes of them on the search files, e.g. 'k=0.25,0.1;gamma_s=0.5'")
     args = ap.parse_args()
+    if args.one_at_a_time:
+        return one_at_a_time(args)
 
     base_cfg = load_config(RiskLabelConfig, args.config)
     search_files, check_files = pick_files(args.data, args.files_per_scenario, args.seed)
@@ -110,6 +115,21 @@ def main() -> None:
         v = getattr(winner_cfg.cost, k)
         print(f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v:.4g}")
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
+
+
+def one_at_a_time(args) -> None:
+    """The configured constants, then each listed DRF/cost constant changed alone (search files)."""
+    base = load_config(RiskLabelConfig, args.config)
+    search_files, _ = pick_files(args.data, args.files_per_scenario, args.seed)
+    samples = [sample_recording(p, base, args.frame_step) for p in tqdm(search_files, desc="sample")]
+    print("configured:", describe(literal_candidate(samples, base)))
+    for part in args.one_at_a_time.split(";"):
+        name, values = part.split("=")
+        section = "drf" if hasattr(base.drf, name.strip()) else "cost"
+        for v in values.split(","):
+            sub = dataclasses.replace(getattr(base, section), **{name.strip(): float(v)})
+            cfg = dataclasses.replace(base, **{section: sub})
+            print(f"{name.strip()} = {v}:", describe(literal_candidate(samples, cfg)), flush=True)
 
 
 if __name__ == "__main__":
