@@ -62,7 +62,8 @@ def test_wta_selects_exact_mode_and_its_loss_is_zero() -> None:
         risk[b, :, k] = risk_t[b]
     logits = torch.zeros(B, K)
     targets = {"target_traj": tt, "target_valid": tv, "target_risk": risk_t}
-    parts = wta_loss({"traj": traj, "risk": risk, "mode_logits": logits}, targets, LossConfig())
+    strict = LossConfig(relaxed_wta=0.0)
+    parts = wta_loss({"traj": traj, "risk": risk, "mode_logits": logits}, targets, strict)
     assert parts["winner"].tolist() == exact
     assert float(parts["traj"]) < 1e-9 and float(parts["risk"]) < 1e-9
     assert math.isclose(float(parts["mode"]), math.log(K), rel_tol=1e-5)  # uniform logits
@@ -80,7 +81,7 @@ def test_huber_loss_matches_loop_and_ignores_invalid_entries() -> None:
     rv = tv & (torch.rand(B, N, F) > 0.3)
     out = {"traj": traj, "risk": risk, "mode_logits": torch.randn(B, K)}
     tg = {"target_traj": tt, "target_valid": tv, "target_risk": rt, "target_risk_valid": rv}
-    parts = wta_loss(out, tg, LossConfig())
+    parts = wta_loss(out, tg, LossConfig(relaxed_wta=0.0))
     k = parts["winner"]
 
     def huber(x):
@@ -108,7 +109,7 @@ def test_huber_loss_matches_loop_and_ignores_invalid_entries() -> None:
     tg2 = dict(tg)
     tg2["target_traj"] = torch.where(tv.unsqueeze(-1), tt, torch.full_like(tt, 1e4))
     tg2["target_risk"] = torch.where(rv, rt, torch.full_like(rt, -1e4))
-    parts2 = wta_loss(out, tg2, LossConfig())
+    parts2 = wta_loss(out, tg2, LossConfig(relaxed_wta=0.0))
     assert math.isclose(float(parts2["total"]), float(parts["total"]), rel_tol=1e-6)
 
 
@@ -146,10 +147,30 @@ def test_loss_gradient_only_reaches_the_winner() -> None:
     parts = wta_loss(
         {"traj": traj, "risk": risk, "mode_logits": torch.zeros(1, 3)},
         {"target_traj": tt, "target_valid": tv, "target_risk": torch.rand(1, 3, 4)},
-        LossConfig(),
+        LossConfig(relaxed_wta=0.0),
     )
     (parts["traj"] + parts["risk"]).backward()
     k = int(parts["winner"][0])
     others = [j for j in range(3) if j != k]
     assert traj.grad[:, :, others].abs().max() == 0 and traj.grad[:, :, k].abs().max() > 0
     assert risk.grad[:, :, others].abs().max() == 0
+
+
+def test_relaxed_wta_shares_eps_of_the_weight_with_the_other_modes() -> None:
+    torch.manual_seed(5)
+    B, N, K, F_ = 2, 3, 4, 5
+    out = {"traj": torch.randn(B, N, K, F_, 2, requires_grad=True), "risk": torch.randn(B, N, K, F_),
+           "mode_logits": torch.randn(B, K)}
+    tg = {"target_traj": torch.randn(B, N, F_, 2), "target_valid": torch.ones(B, N, F_, dtype=torch.bool),
+          "target_risk": torch.randn(B, N, F_), "target_risk_valid": torch.ones(B, N, F_, dtype=torch.bool)}
+    eps = 0.2
+    parts = wta_loss(out, tg, LossConfig(relaxed_wta=eps))
+    k_star = parts["winner"]
+    huber = torch.nn.functional.huber_loss(out["traj"], tg["target_traj"].unsqueeze(2), reduction="none")
+    per_mode = huber.sum(-1).sum((1, 3))  # [B, K], summed over agents, steps and x/y
+    weights = torch.full((B, K), eps / (K - 1))
+    weights[torch.arange(B), k_star] = 1 - eps
+    torch.testing.assert_close(parts["traj"], (per_mode * weights).sum() / (B * N * F_))
+    parts["total"].backward()
+    grads = out["traj"].grad.abs().sum((1, 3, 4))  # [B, K]: every mode now gets a gradient
+    assert (grads > 0).all()

@@ -2,10 +2,13 @@
 
 Joint modes: mode k of a scene is one future for *all* its agents, so the winner is chosen per
 scene: k* = argmin_k sum over agents valid in the future of the endpoint error, where an agent's
-endpoint is its last valid future step (agents leave the scene). Only mode k* is regressed
-(Huber on positions and on risk targets over valid future steps); the mode head learns k* by
-cross-entropy. The conflict head is trained per real agent by binary cross-entropy with the rare
-positives up-weighted (`conflict_pos_weight`); it does not depend on the winning mode.
+endpoint is its last valid future step (agents leave the scene). Mode k* is regressed (Huber on
+positions and on risk targets over valid future steps); the mode head learns k* by
+cross-entropy. With `relaxed_wta` > 0 ("relaxed winner-takes-all", after Rupprecht et al. 2017)
+the other K - 1 modes share that fraction of the regression weight: without it a mode that loses
+early never gets a gradient again, and a short run can collapse onto one mode. The conflict head
+is trained per real agent by binary cross-entropy with the rare positives up-weighted
+(`conflict_pos_weight`); it does not depend on the winning mode.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ class LossConfig:
     huber_delta_traj: float = 1.0  # m
     huber_delta_risk: float = 1.0  # risk target units (log1p space)
     conflict_pos_weight: float = 10.0  # BCE weight of a conflicting agent (about 1 in 40 agents is one)
+    relaxed_wta: float = 0.05  # regression weight shared by the non-winning modes (0 = strict WTA)
 
 
 def last_valid_index(valid: Tensor) -> Tensor:
@@ -63,16 +67,17 @@ def wta_loss(outputs: dict[str, Tensor], targets: dict[str, Tensor], cfg: LossCo
     with torch.no_grad():
         k_star = winner_modes(traj, tt, tv)
     B, N, K, Fs = risk.shape
-    sel = k_star.reshape(B, 1, 1, 1).expand(B, N, 1, Fs)
-    best_risk = risk.gather(2, sel).squeeze(2)  # [B, N, F]
-    best_traj = traj.gather(2, sel.unsqueeze(-1).expand(B, N, 1, Fs, 2)).squeeze(2)  # [B, N, F, 2]
+    # per-mode weights: 1 - eps for the winner, eps / (K - 1) for each other mode (eps = 0: strict)
+    eps = cfg.relaxed_wta if K > 1 else 0.0
+    mode_w = torch.full((B, K), eps / max(K - 1, 1), dtype=traj.dtype, device=traj.device)
+    mode_w.scatter_(1, k_star.reshape(B, 1), 1.0 - eps)
     w = tv.to(traj.dtype)
     n_valid = w.sum().clamp(min=1.0)
     wr = targets.get("target_risk_valid", tv).to(traj.dtype)  # risk may be unknown where a pose is known
-    l_traj = (F.huber_loss(best_traj, tt, reduction="none", delta=cfg.huber_delta_traj).sum(-1) * w).sum()
-    l_traj = l_traj / n_valid
-    l_risk = F.huber_loss(best_risk, tr, reduction="none", delta=cfg.huber_delta_risk)
-    l_risk = (l_risk * wr).sum() / wr.sum().clamp(min=1.0)
+    l_traj_k = F.huber_loss(traj, tt.unsqueeze(2), reduction="none", delta=cfg.huber_delta_traj).sum(-1)
+    l_traj = (l_traj_k * w.unsqueeze(2) * mode_w.reshape(B, 1, K, 1)).sum() / n_valid
+    l_risk_k = F.huber_loss(risk, tr.unsqueeze(2), reduction="none", delta=cfg.huber_delta_risk)
+    l_risk = (l_risk_k * wr.unsqueeze(2) * mode_w.reshape(B, 1, K, 1)).sum() / wr.sum().clamp(min=1.0)
     scene_has = tv.flatten(1).any(-1).to(traj.dtype)  # scenes with no valid future teach nothing
     ce = F.cross_entropy(logits, k_star, reduction="none")
     l_mode = (ce * scene_has).sum() / scene_has.sum().clamp(min=1.0)
