@@ -80,7 +80,7 @@ def main() -> None:
         rows["build-cache"][f"local {j} proc"] = counts["build-cache"] / s
     build_cache(files, cache, labels_parquet=labels, progress=False)
     shards = window_shards(files, cache, model.feature_cfg, progress=False)
-    s, cols = timed(lambda k: screen_windows(iter_shard_windows(shards), model, cfg=cfg, progress=False),
+    s, cols = timed(lambda k: screen_windows(iter_shard_windows(shards), model, cfg=cfg),
                     args.repeats)
     counts["screen"] = len(cols["score"])
     rows["screen"]["local 1 proc"] = counts["screen"] / s

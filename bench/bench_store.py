@@ -192,7 +192,7 @@ def bench_screen(n_files: int, runs: int, pg: PgDatabase, workdir: Path) -> None
     meta = screen_metadata(scorer, None, cfg, files)
 
     def screen(with_db: bool) -> None:
-        cols = screen_windows(iter_shard_windows(shards), scorer, None, cfg, progress=False, total=total)
+        cols = screen_windows(iter_shard_windows(shards), scorer, None, cfg)
         ranked = rank_columns(cols)
         write_ranked(ranked, workdir / "e2e.parquet", meta)
         if with_db:

@@ -25,6 +25,7 @@ NUMPY_ONLY_MODULES = ("model/features.py", "model/maps.py", "model/polylines.py"
 SERVICE_MAY_IMPORT = {
     "model.features", "model.maps", "model.polylines", "model.checksum",
     "risk_labels.types", "risk_labels.config", "risk_labels.cli_common",
+    "model.fusion",  # the fused screening score: numpy, and what it imports is numpy-only too
 }
 PRODUCTION = ("risk_labels", "model", "training", "service", "riskscreen")
 
@@ -98,16 +99,36 @@ def test_service_imports_only_numpy_only_modules_of_ours():
         for name in sorted(_imported_modules(path)):
             top = name.split(".")[0]
             ours_not_allowed = top in OURS and top != "service" and name not in SERVICE_MAY_IMPORT
+            if path.name == "sink.py" and top == "store":
+                ours_not_allowed = False  # the optional result sink; store is a leaf (test above)
             if top in {"torch", "training"} or ours_not_allowed:
                 bad.append(f"{path.relative_to(REPO)} imports {name}")
     assert not bad, bad
 
 
+def _our_module_path(name: str) -> Path | None:
+    for candidate in (REPO / (name.replace(".", "/") + ".py"), REPO / name.replace(".", "/") / "__init__.py"):
+        if candidate.exists():
+            return candidate
+    return None
+
+
 def test_service_allowed_modules_are_numpy_only():
-    """What service may import must itself stay clear of torch and training."""
-    for module in sorted(SERVICE_MAY_IMPORT):
-        path = REPO / (module.replace(".", "/") + ".py")
-        assert not _imported_top_levels(path) & {"torch", "training", "onnx"}, module
+    """What service may import, and everything of ours that it imports in turn, must stay clear
+    of torch, training and onnx."""
+    seen: set[str] = set()
+    todo = sorted(SERVICE_MAY_IMPORT)
+    while todo:
+        module = todo.pop()
+        if module in seen:
+            continue
+        seen.add(module)
+        path = _our_module_path(module)
+        assert path is not None, module
+        names = _imported_modules(path)
+        assert not {n.split(".")[0] for n in names} & {"torch", "training", "onnx"}, module
+        todo += [n for n in names if n.split(".")[0] in OURS and _our_module_path(n) is not None]
+    assert "risk_labels.ssm" in seen  # the walk follows imports (model.fusion -> risk_labels.ssm)
 
 
 def _imports_reference(path: Path) -> bool:

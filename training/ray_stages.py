@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import itertools
 import math
 import time
 from collections.abc import Sequence
@@ -200,26 +201,23 @@ def _plan_blocks(prepared: list[tuple[int, str, list[int]]], batch_size: int, ac
     (at least 4 blocks per actor when there are enough)."""
     import pyarrow as pa
 
-    file_idx = [f for f, _, idx in prepared for _ in idx]
-    shard = [s for _, s, idx in prepared for _ in idx]
-    index = [i for _, _, idx in prepared for i in idx]
-    total = len(index)
-    if total == 0:
+    rows = [(f, s, i) for f, s, idx in prepared for i in idx]
+    if not rows:
         return []
-    batch, batch_len, next_id = [], [], 0
+    batch, batch_len, starts = [], [], []  # starts: the row where each batch begins
     for _, _, idx in prepared:  # batches never cross files
         for start in range(0, len(idx), batch_size):
             size = min(batch_size, len(idx) - start)
-            batch += [next_id] * size
+            starts.append(len(batch))
+            batch += [len(starts) - 1] * size
             batch_len += [size] * size
-            next_id += 1
-    n_batches = next_id
-    per_file = total / max(1, len(prepared))
+    n_batches = len(starts)
+    per_file = len(rows) / max(1, len(prepared))
     per_block = max(1, min(round(per_file / batch_size), math.ceil(n_batches / (4 * max(1, actors)))))
-    step = per_block * batch_size
-    return [pa.table({"file": file_idx[s:s + step], "shard": shard[s:s + step], "index": index[s:s + step],
-                      "batch": batch[s:s + step], "batch_len": batch_len[s:s + step]})
-            for s in range(0, total, step)]
+    cuts = [*starts[::per_block], len(rows)]  # blocks end on batch boundaries: no batch is split
+    return [pa.table({"file": [r[0] for r in rows[a:b]], "shard": [r[1] for r in rows[a:b]],
+                      "index": [r[2] for r in rows[a:b]], "batch": batch[a:b], "batch_len": batch_len[a:b]})
+            for a, b in itertools.pairwise(cuts)]
 
 
 def _table_columns(table) -> dict[str, np.ndarray]:
@@ -367,7 +365,7 @@ def _score(plan, pending, finish, model, extra, cfg, actors, actor_cls, progress
     ds = ray.data.from_arrow(blocks).map_batches(
         actor_cls,
         compute=ray.data.ActorPoolStrategy(min_size=1, max_size=actors),
-        batch_size=cfg.batch_size,
+        batch_size=None,  # one call per block: blocks hold whole screening batches (_plan_blocks)
         batch_format="pyarrow",
         num_cpus=1,
         fn_constructor_kwargs={"model_path": str(model.path),

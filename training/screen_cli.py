@@ -148,6 +148,7 @@ def screen_command(
         batches = iter([(cols, 0)] if cols else [])
         no_map: list[str] = []
     else:
+        summary = None
         try:
             shards = window_shards(files, cache_dir, scorer.feature_cfg, maps_dir=maps, labels_table=labels,
                                    workers=workers)
