@@ -249,3 +249,20 @@ def test_parallel_screening_writes_the_same_table(tmp_path, tiny_model):
     assert len(tables[0]) == 34
     pd.testing.assert_frame_equal(tables[0], tables[1])
     assert not list(tmp_path.glob(".*partial*"))  # the streaming part file is gone
+
+
+def test_versus_best_baseline_picks_the_best_per_metric_and_applies_the_bar():
+    from training.report import versus_best_baseline
+
+    def summary(auc, ap, p100):
+        return sm.ScreeningSummary(auc=auc, ap=ap, precision_at={100: p100}, workload=0.5, recall_target=0.8,
+                                   n_windows=1000, n_positive=50)
+
+    summaries = {"score": summary(0.80, 0.30, 0.40), "inv_ttc": summary(0.74, 0.13, 0.20),
+                 "podar": summary(0.76, 0.10, 0.45)}
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+            for line in versus_best_baseline(summaries, {}) if line.startswith("| ") and "---" not in line}
+    assert rows["AUC"][2:] == ["PODAR 0.760", "best + 0.05 = 0.810", "not met"]  # 0.80 < 0.81
+    assert rows["AP"][2:] == ["1/TTC 0.130", "1.5 x best = 0.195", "met"]
+    assert rows["P@100"][2:] == ["PODAR 0.450", "best = 0.450", "not met"]
+    assert versus_best_baseline({"score": summaries["score"]}, {}) == []  # no baseline screened

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from training import screening_metrics as sm
-from training.screen import METHOD_LABELS, read_ranked
+from training.screen import BASELINES, METHOD_LABELS, read_ranked
 
 KS: tuple[int, ...] = sm.DEFAULT_KS
 RECALL_TARGET: float = sm.DEFAULT_RECALL_TARGET
@@ -69,6 +69,29 @@ def scenario_table(df, methods: Sequence[str], meta) -> list[str]:
     return _markdown_table(header, rows)
 
 
+def versus_best_baseline(summaries: dict[str, sm.ScreeningSummary], meta) -> list[str]:
+    """The screening bar: the fused score against the best surrogate baseline on each metric
+    (AUC + 0.05, 1.5 x AP, P@100 at least equal); empty when either side was not screened."""
+    bases = [m for m in BASELINES if m in summaries]
+    if "score" not in summaries or not bases:
+        return []
+    model = summaries["score"]
+    b_auc = max(bases, key=lambda m: summaries[m].auc)
+    b_ap = max(bases, key=lambda m: summaries[m].ap)
+    b_p = max(bases, key=lambda m: summaries[m].precision_at.get(100, float("nan")))
+    checks = [
+        ("AUC", model.auc, summaries[b_auc].auc, b_auc, summaries[b_auc].auc + 0.05, "best + 0.05"),
+        ("AP", model.ap, summaries[b_ap].ap, b_ap, 1.5 * summaries[b_ap].ap, "1.5 x best"),
+    ]
+    if 100 in model.precision_at:
+        p_best = summaries[b_p].precision_at[100]
+        checks.append(("P@100", model.precision_at[100], p_best, b_p, p_best, "best"))
+    rows = [[name, _fmt(ours), f"{_label(meta, who)} {_fmt(best)}", f"{rule} = {_fmt(bar)}",
+             "met" if ours >= bar else "not met"] for name, ours, best, who, bar, rule in checks]
+    return ["", "## Fused score against the best baseline", ""] + _markdown_table(
+        ["metric", "model (fused)", "best baseline", "bar", "result"], rows)
+
+
 def write_markdown(df, meta, methods, summaries, figures: list[str], notes: list[str], ranked: Path,
                    out: Path) -> Path:
     n, pos = len(df), int(df["label"].sum())
@@ -103,6 +126,7 @@ def write_markdown(df, meta, methods, summaries, figures: list[str], notes: list
         "workload": min(methods, key=lambda m: summaries[m].workload),
     }
     lines += ["", "Best: " + ", ".join(f"{k} {_label(meta, v)}" for k, v in best.items()) + "."]
+    lines += versus_best_baseline(summaries, meta)
     lines += ["", "## Per scenario (AUC / AP)", ""] + scenario_table(df, methods, meta)
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
     overlap = meta.get("screened_training_recordings") or []
