@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from service.core import InputError, ScoredSegment
+from service.schemas import EXPLANATION_FIELDS
 
 
 def agent_to_dict(a: Any) -> dict[str, Any]:
@@ -83,9 +84,11 @@ def scored_to_result(pb2: Any, scored: ScoredSegment, model_version: str) -> Any
         model_version=model_version,
         queue_ms=scored.queue_ms,
         compute_ms=scored.compute_ms,
+        **{name: kind(r[name]) for name, kind in EXPLANATION_FIELDS.items()},
     )
     for a in r["agents"]:
-        ar = out.agents.add(id=a["id"], valid=bool(a["valid"]))
+        ar = out.agents.add(id=a["id"], valid=bool(a["valid"]),
+                            conflict_probability=float(a["conflict_probability"]))
         ar.risk.extend(np.asarray(a["risk"], dtype=np.float64).tolist())
         for p, tr in zip(a["probabilities"], a["trajectories"], strict=True):
             tr = np.asarray(tr, dtype=np.float64)
@@ -107,6 +110,7 @@ def result_to_dict(r: Any) -> dict[str, Any]:
     return {
         "id": r.id,
         "scenario_score": r.scenario_score,
+        **{name: getattr(r, name) for name in EXPLANATION_FIELDS},
         "agents": [
             {
                 "id": a.id,
@@ -116,6 +120,7 @@ def result_to_dict(r: Any) -> dict[str, Any]:
                     {"probability": t.probability, "points": [[x, y] for x, y in zip(t.x, t.y, strict=True)]}
                     for t in a.trajectories
                 ],
+                "conflict_probability": a.conflict_probability,
             }
             for a in r.agents
         ],

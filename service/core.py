@@ -23,7 +23,7 @@ from service.batcher import Batcher, BatchPolicy, ComputeFailed, DeadlineExceede
 from service.config import ServiceConfig
 from service.metrics import Metrics
 from service.runtime import ModelRuntime
-from service.schemas import InputLimits, Schemas, build_schemas, error_list
+from service.schemas import EXPLANATION_FIELDS, InputLimits, Schemas, build_schemas, error_list
 
 log = logging.getLogger("riskscreen.service")
 
@@ -251,6 +251,7 @@ class ScoringCore:
         return {
             "id": r["id"],
             "scenario_score": float(r["score"]),
+            **{name: kind(r[name]) for name, kind in EXPLANATION_FIELDS.items()},
             "agents": [
                 {
                     "id": a["id"],
@@ -260,6 +261,7 @@ class ScoringCore:
                         {"probability": float(p), "points": np.ascontiguousarray(tr, dtype=np.float64)}
                         for p, tr in zip(a["probabilities"], a["trajectories"], strict=True)
                     ],
+                    "conflict_probability": float(a["conflict_probability"]),
                 }
                 for a in r["agents"]
             ],

@@ -15,6 +15,14 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, TypeAdapter, fiel
 from model.features import POLYLINE_TYPES
 from risk_labels.types import AGENT_TYPE_ALIASES, AGENT_TYPES, normalise_agent_type
 
+EXPLANATION_FIELDS: dict[str, type] = {
+    "conflict_probability": float, "calibrated": bool, "driver": str, "counterpart": str,
+    "peak_t_s": float, "risk_peak": float, "conflict_max": float, "pred_conflict": float,
+    "pred_inv_ttc": float,
+}
+"""Per-segment fields of a result beside `scenario_score` (decode_outputs' keys, the proto's and
+the JSON's names): the calibrated probability, the explanation and the fusion's evidence."""
+
 
 @dataclasses.dataclass(frozen=True)
 class InputLimits:
@@ -199,10 +207,21 @@ def build_schemas(limits: InputLimits) -> Schemas:
         valid: bool = Field(description="observed at the last history frame; only these count in the score")
         risk: list[float] = Field(description="F-step predicted risk, label units, weighted over the modes")
         trajectories: list[Trajectory] = Field(description="top-K futures in the input's coordinates")
+        conflict_probability: float = Field(
+            description="P(in a conflicting pair within the horizon), 0 for agents not valid")
 
     class Result(BaseModel):
         id: str
-        scenario_score: float
+        scenario_score: float = Field(description="the fused screening score: calibrated P(conflict)")
+        conflict_probability: float = Field(description="equal to scenario_score")
+        calibrated: bool = Field(description="false when the model carries no fitted combiner")
+        driver: str = Field(description="agent with the highest conflict probability")
+        counterpart: str = Field(description="agent the driver closes on; empty when none does")
+        peak_t_s: float = Field(description="time of the peak, seconds after the last history frame")
+        risk_peak: float = Field(description="peak predicted risk over valid agents and steps (label units)")
+        conflict_max: float = Field(description="largest per-agent conflict probability")
+        pred_conflict: float = Field(description="predicted-future P(conflict), mode-weighted")
+        pred_inv_ttc: float = Field(description="predicted-future 1/TTC (1/s), mode-weighted")
         agents: list[AgentResult]
         model_version: str
         queue_ms: float

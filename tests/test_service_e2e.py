@@ -13,6 +13,7 @@ import pytest
 from service_support import build_test_model, direct_results, make_segment, server_handle
 
 from service.client import GrpcClient, HttpClient, ScoringError
+from service.schemas import EXPLANATION_FIELDS
 
 FAST = dict(
     max_batch_segments=8,
@@ -49,9 +50,15 @@ def grpc_client(server):
 def _assert_same(result: dict, want: dict) -> None:
     assert result["id"] == want["id"]
     assert result["scenario_score"] == pytest.approx(want["score"], rel=1e-5, abs=1e-9)
+    for name in EXPLANATION_FIELDS:  # the explanation and evidence, on both protocols
+        if isinstance(want[name], str | bool):
+            assert result[name] == want[name], name
+        else:
+            assert result[name] == pytest.approx(want[name], rel=1e-5, abs=1e-9), name
     assert [a["id"] for a in result["agents"]] == [a["id"] for a in want["agents"]]
     for a, b in zip(result["agents"], want["agents"], strict=True):
         assert a["valid"] == b["valid"]
+        assert a["conflict_probability"] == pytest.approx(b["conflict_probability"], rel=1e-5, abs=1e-9)
         np.testing.assert_allclose(a["risk"], b["risk"], rtol=1e-5, atol=1e-9)
         np.testing.assert_allclose(
             [t["probability"] for t in a["trajectories"]], b["probabilities"], rtol=1e-5

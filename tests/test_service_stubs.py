@@ -8,6 +8,7 @@ import sys
 from service_support import REPO
 
 from service import grpc_stubs
+from service.schemas import EXPLANATION_FIELDS
 
 
 def test_generated_stubs_match_a_fresh_generation_from_the_proto(tmp_path):
@@ -27,6 +28,8 @@ def test_stubs_carry_the_api_of_the_proto():
     assert hasattr(pb2_grpc, "RiskScorerStub") and hasattr(pb2_grpc, "add_RiskScorerServicer_to_server")
     fields = {f.name for f in pb2.Result.DESCRIPTOR.fields}
     assert {"id", "scenario_score", "agents", "model_version", "queue_ms", "compute_ms", "error"} <= fields
+    assert set(EXPLANATION_FIELDS) <= fields  # the explanation travels over gRPC too
+    assert "conflict_probability" in {f.name for f in pb2.AgentResult.DESCRIPTOR.fields}
 
 
 def test_a_fresh_checkout_without_stubs_generates_them_on_import(tmp_path):
