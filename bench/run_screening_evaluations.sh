@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The two screening evaluations of docs/SCREENING.md, end to end, from trained runs:
+#   runs/full        evaluation 1 (held-out recording files), the bundled model
+#   runs/noattn      the same split, --no-risk-attention      (ablation)
+#   runs/noconflict  the same split, --no-conflict-head       (ablation)
+#   runs/full_ft     evaluation 2, --holdout-scenario DR_USA_Roundabout_FT (unseen location)
+# trained with (same budget each, 4 at once on 2 cores):
+#   riskscreen train --cache-dir .cache/windows --out runs/NAME --preset small --epochs 4 \
+#       --max-minutes 95 --num-threads 1 --set lr=1e-3 [--no-risk-attention | --no-conflict-head |
+#       --holdout-scenario DR_USA_Roundabout_FT]
+# Each model is exported with its fused score fitted on its run's dev files (never the test files),
+# evaluated on the test files (minJointADE/FDE, risk and conflict-head metrics), then screened.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RS=${RS:-.venv/bin/riskscreen}
+DATA=${DATA:-../shared/data/interaction/recorded_trackfiles}
+CACHE=${CACHE:-.cache/windows}
+OUT=${OUT:-out/evaluations}
+mkdir -p "$OUT"
+
+for run in full noattn noconflict full_ft; do
+    [ -f "runs/$run/best.pt" ] || { echo "missing runs/$run/best.pt" >&2; exit 2; }
+    [ -f "runs/$run/model.onnx" ] || "$RS" export "runs/$run/best.pt" --out "runs/$run/model.onnx" \
+        --fit-split "runs/$run/split.json" --cache-dir "$CACHE"
+    [ -f "$OUT/$run.eval.csv" ] || "$RS" evaluate --onnx "runs/$run/model.onnx" --cache-dir "$CACHE" \
+        --split "runs/$run/split.json" --out "$OUT/$run.eval" --num-threads 2
+done
+
+# evaluation 1: held-out recording files, with both ablations as extra columns
+"$RS" screen "$DATA" --split runs/full/split.json --model runs/full/model.onnx \
+    --no-attn-model runs/noattn/model.onnx --no-conflict-model runs/noconflict/model.onnx \
+    --cache-dir "$CACHE" -j 2 --out "$OUT/eval1_ranked.parquet" \
+    --report docs/screening/eval1
+# evaluation 2: the unseen location, screened by the model that never saw it
+"$RS" screen "$DATA/DR_USA_Roundabout_FT" --split runs/full_ft/split.json --model runs/full_ft/model.onnx \
+    --cache-dir "$CACHE" -j 2 --out "$OUT/eval2_ranked.parquet" --report docs/screening/eval2
