@@ -36,7 +36,8 @@ def test_tiny_model_overfits_a_tiny_batch() -> None:
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     losses = []
     for _ in range(400):  # seeded; falls 10x in ~150 steps
-        parts = wta_loss(model(**{k: batch[k] for k in INPUT_NAMES}), batch, LossConfig())
+        # strict winner-takes-all: the relaxed default keeps 5 % of the losing modes' error, a floor
+        parts = wta_loss(model(**{k: batch[k] for k in INPUT_NAMES}), batch, LossConfig(relaxed_wta=0.0))
         opt.zero_grad()
         parts["total"].backward()
         opt.step()
