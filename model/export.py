@@ -24,10 +24,11 @@ import torch
 from model.checksum import sha256_file
 from model.features import OUTPUT_NAMES
 from model.network import INPUT_NAMES, ModelConfig, RiskPredictor, preset_config
+from model.onnx_io import META_PREFIX
 from model.synthetic import synthetic_features
 
 OPSET = 18  # <= 22; LayerNormalization needs >= 17
-METADATA_PREFIX = "riskscreen."
+METADATA_PREFIX = META_PREFIX
 
 
 class _TupleOutputs(torch.nn.Module):
@@ -283,15 +284,11 @@ def _card_sections(extra: dict[str, Any]) -> list[str]:
 
 
 def read_metadata(onnx_path: str | Path) -> dict[str, str]:
-    """The `riskscreen.*` metadata of an exported file (prefix stripped)."""
-    import onnx
+    """The `riskscreen.*` metadata of an exported file (prefix stripped), read as the service and
+    screening read it (`model.onnx_io`)."""
+    from model import onnx_io
 
-    proto = onnx.load(str(onnx_path), load_external_data=False)
-    return {
-        p.key[len(METADATA_PREFIX) :]: p.value
-        for p in proto.metadata_props
-        if p.key.startswith(METADATA_PREFIX)
-    }
+    return onnx_io.read_metadata(onnx_path)
 
 
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[RiskPredictor, dict[str, Any]]:
@@ -405,13 +402,10 @@ def export_tiny_for_tests(path: str | Path, seed: int = 0, cache: bool = True) -
 
 
 def onnx_session(path: str | Path, threads: int = 1):
-    """An onnxruntime CPU session (used by evaluation, tests and the benchmark)."""
-    import onnxruntime as ort
+    """An onnxruntime CPU session (used by evaluation, tests and the benchmark): `model.onnx_io`'s."""
+    from model.onnx_io import create_session
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    return create_session(path, threads=threads, inter_op_threads=1)
 
 
 def run_onnx(session, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -19,6 +19,7 @@ import numpy as np
 
 from model.checksum import sha256_file
 from model.features import (
+    AGENT_ATTR_DIM,
     AGENT_HIST_CHANNELS,
     FEATURE_NAMES,
     OUTPUT_NAMES,
@@ -30,31 +31,16 @@ from model.features import (
     build_features,
     decode_outputs,
 )
-from model.fusion import combiner_from_metadata
-from risk_labels.types import AGENT_TYPES
+from model.onnx_io import OnnxModelError, open_model
 from service.config import ServiceConfig
 
 log = logging.getLogger("riskscreen.service")
 
 _DEFAULTS = ServiceConfig()
-META_PREFIX = "riskscreen."
 
 
 class ModelLoadError(RuntimeError):
     """The model file is missing, unreadable, or lacks what the service needs (message says which)."""
-
-
-def feature_config_from_json(text: str) -> FeatureConfig:
-    """FeatureConfig from the model's metadata; keys this version does not know are ignored (logged)."""
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ModelLoadError(f"metadata riskscreen.feature_config is not JSON: {exc}") from None
-    known = {f.name for f in dataclasses.fields(FeatureConfig)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        log.warning(json.dumps({"event": "unknown_feature_config_keys", "keys": unknown}))
-    return FeatureConfig(**{k: v for k, v in data.items() if k in known})
 
 
 def bucket_sizes(requested: Sequence[int], maximum: int) -> tuple[int, ...]:
@@ -109,7 +95,7 @@ def dummy_features(cfg: FeatureConfig, b: int, n: int, m: int) -> dict[str, np.n
     hist[..., 0] = 10.0 * t
     hist[..., 2] = 10.0
     hist[..., 4] = 1.0
-    agent_attr = np.zeros((b, n, 2 + len(AGENT_TYPES)), np.float32)
+    agent_attr = np.zeros((b, n, AGENT_ATTR_DIM), np.float32)
     agent_attr[..., 0], agent_attr[..., 1], agent_attr[..., 2] = 4.5, 1.8, 1.0
     map_points = np.zeros((b, m, p, 2), np.float32)
     map_points[..., 0] = np.linspace(-10.0, 10.0, p, dtype=np.float32)
@@ -130,16 +116,6 @@ def dummy_features(cfg: FeatureConfig, b: int, n: int, m: int) -> dict[str, np.n
     }
 
 
-def _choose_providers(preferred: Sequence[str]) -> list[str]:
-    import onnxruntime as ort
-
-    available = set(ort.get_available_providers())
-    chosen = [p for p in preferred if p in available]
-    if "CPUExecutionProvider" not in chosen:
-        chosen.append("CPUExecutionProvider")
-    return chosen
-
-
 class ModelRuntime:
     """One onnxruntime session over one model file, plus what the service needs to know about it."""
 
@@ -155,19 +131,12 @@ class ModelRuntime:
         polyline_buckets: Sequence[int] = _DEFAULTS.polyline_buckets,
         max_agents: int = 0,
     ) -> None:
-        import onnxruntime as ort
-
         self.path = Path(path)
-        if not self.path.is_file():
-            raise ModelLoadError(f"model file {self.path} does not exist")
-        opts = ort.SessionOptions()
-        if intra_op_threads > 0:
-            opts.intra_op_num_threads = intra_op_threads
-        opts.log_severity_level = 3
         try:
-            self.session = ort.InferenceSession(str(self.path), opts, providers=_choose_providers(providers))
-        except Exception as exc:  # noqa: BLE001 - onnxruntime raises several unrelated types
-            raise ModelLoadError(f"onnxruntime cannot load {self.path}: {exc}") from None
+            model = open_model(self.path, threads=intra_op_threads, providers=providers)
+        except OnnxModelError as exc:
+            raise ModelLoadError(str(exc)) from None
+        self.session = model.session
         self.provider = self.session.get_providers()[0]
         inputs = {i.name for i in self.session.get_inputs()}
         outputs = [o.name for o in self.session.get_outputs()]
@@ -177,16 +146,10 @@ class ModelRuntime:
                 f"({list(FEATURE_NAMES)} -> {list(OUTPUT_NAMES)})"
             )
         self.output_names = [n for n in OUTPUT_NAMES if n in outputs]
-        meta = dict(self.session.get_modelmeta().custom_metadata_map)
-        self.metadata = {k[len(META_PREFIX) :]: v for k, v in meta.items() if k.startswith(META_PREFIX)}
-        if "feature_config" not in self.metadata:
-            raise ModelLoadError(f"{self.path}: metadata key {META_PREFIX}feature_config is missing")
-        self.feature_config = feature_config_from_json(self.metadata["feature_config"])
-        self.version = self.metadata.get("version", "unknown")
-        try:
-            self.combiner = combiner_from_metadata(self.metadata)
-        except ValueError as exc:
-            raise ModelLoadError(f"{self.path}: {exc}") from None
+        self.metadata = model.metadata
+        self.feature_config = model.feature_config
+        self.version = model.version
+        self.combiner = model.combiner
         self.name = self.path.stem
         self.sha256 = sha256_file(self.path)
         cfg = self.feature_config

@@ -26,6 +26,7 @@ SERVICE_MAY_IMPORT = {
     "model.features", "model.maps", "model.polylines", "model.checksum",
     "risk_labels.types", "risk_labels.config", "risk_labels.cli_common",
     "model.fusion",  # the fused screening score: numpy, and what it imports is numpy-only too
+    "model.onnx_io",  # opening an exported model: onnxruntime + numpy, no torch or onnx package
 }
 PRODUCTION = ("risk_labels", "model", "training", "service", "riskscreen")
 

@@ -180,31 +180,20 @@ class OnnxScreener:
     `decode_outputs` (with the model's combiner) -> the model columns of the ranked table."""
 
     def __init__(self, path: str | Path, cfg: ScreenConfig) -> None:
-        import onnxruntime as ort
-
-        from model.features import FeatureConfig
-        from model.fusion import combiner_from_metadata
+        from model.onnx_io import OnnxModelError, open_model
 
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"model {self.path} does not exist")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = cfg.threads
-        opts.inter_op_num_threads = 1
         try:
-            self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ValueError(f"model {self.path}: onnxruntime cannot load it ({exc})") from None
-        meta = self.session.get_modelmeta().custom_metadata_map
-        raw = meta.get("riskscreen.feature_config")
-        if raw is None:
-            raise ValueError(f"model {self.path}: no riskscreen.feature_config metadata "
-                             "(not a riskscreen export)")
-        fields = {f.name for f in dataclasses.fields(FeatureConfig)}
-        self.feature_cfg = FeatureConfig(**{k: v for k, v in json.loads(raw).items() if k in fields})
-        self.combiner = combiner_from_metadata({k[len("riskscreen."):]: v for k, v in meta.items()
-                                                if k.startswith("riskscreen.")})
-        self.training_recordings = set(json.loads(meta.get("riskscreen.training_recordings", "[]")))
+            model = open_model(self.path, threads=cfg.threads, inter_op_threads=1)
+        except OnnxModelError as exc:
+            raise ValueError(f"model {exc}") from None
+        self.session = model.session
+        self.metadata = model.metadata
+        self.feature_cfg = model.feature_config
+        self.combiner = model.combiner
+        self.training_recordings = model.training_recordings
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
         self.cfg = cfg
