@@ -23,7 +23,7 @@ import torch
 
 from model.checksum import sha256_file
 from model.features import OUTPUT_NAMES
-from model.network import INPUT_NAMES, ModelConfig, RiskPredictor, preset_config
+from model.network import INPUT_NAMES, ModelConfig, RiskPredictor, preset_for_features
 from model.onnx_io import META_PREFIX
 from model.synthetic import synthetic_features
 
@@ -382,7 +382,7 @@ def export_tiny_for_tests(path: str | Path, seed: int = 0, cache: bool = True) -
         return path
     fcfg = FeatureConfig()
     torch.manual_seed(seed)
-    cfg = preset_config("tiny", history_steps=fcfg.history, future_steps=fcfg.future, hist_dt=fcfg.dt)
+    cfg = preset_for_features("tiny", fcfg)
     out = export_onnx(
         RiskPredictor(cfg),
         path,

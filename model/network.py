@@ -115,6 +115,22 @@ def preset_config(name: str, **overrides) -> ModelConfig:
     return ModelConfig(**{**PRESETS[name], **overrides})
 
 
+# ModelConfig fields that are input shapes: derived from the FeatureConfig and model.features
+SHAPE_FIELDS = ("history_steps", "future_steps", "hist_dt", "agent_hist_dim", "agent_attr_dim",
+                "map_attr_dim")
+
+
+def preset_for_features(name: str, fcfg, **overrides) -> ModelConfig:
+    """The named preset with its shape fields taken from `fcfg` (a model.features.FeatureConfig:
+    H, F, dt) and the feature widths of model.features; shape fields cannot be overridden."""
+    bad = sorted(set(overrides) & set(SHAPE_FIELDS))
+    if bad:
+        raise ValueError(f"{', '.join(bad)} come from the FeatureConfig, not from overrides")
+    return preset_config(name, history_steps=fcfg.history, future_steps=fcfg.future, hist_dt=fcfg.dt,
+                         agent_hist_dim=AGENT_HIST_CHANNELS, agent_attr_dim=AGENT_ATTR_DIM,
+                         map_attr_dim=MAP_ATTR_DIM, **overrides)
+
+
 # ------------------------------------------------------------------------------------------------
 # building blocks
 # ------------------------------------------------------------------------------------------------

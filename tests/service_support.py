@@ -32,11 +32,11 @@ def build_test_model(
     import onnx
     from onnx import TensorProto, helper
 
-    from model.features import AGENT_TYPES, POLYLINE_TYPES, FeatureConfig, feature_config_dict
+    from model.features import AGENT_ATTR_DIM, MAP_ATTR_DIM, FeatureConfig, feature_config_dict
 
     fc = FeatureConfig(**(feature_config or {}))
     H, F, K, P = fc.history, fc.future, NUM_MODES, fc.polyline_points
-    A = 2 + len(AGENT_TYPES)
+    A = AGENT_ATTR_DIM
     f32, bl = TensorProto.FLOAT, TensorProto.BOOL
     inputs = [
         helper.make_tensor_value_info("agent_hist", f32, ["B", "N", H, 6]),
@@ -46,7 +46,7 @@ def build_test_model(
         helper.make_tensor_value_info("agent_mask", bl, ["B", "N"]),
         helper.make_tensor_value_info("map_points", f32, ["B", "M", P, 2]),
         helper.make_tensor_value_info("map_pose", f32, ["B", "M", 3]),
-        helper.make_tensor_value_info("map_attr", f32, ["B", "M", len(POLYLINE_TYPES)]),
+        helper.make_tensor_value_info("map_attr", f32, ["B", "M", MAP_ATTR_DIM]),
         helper.make_tensor_value_info("map_mask", bl, ["B", "M"]),
     ]
     outputs = [

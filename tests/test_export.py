@@ -21,7 +21,7 @@ from model.export import (
     run_onnx,
     sha256_file,
 )
-from model.network import OUTPUT_NAMES, RiskPredictor, preset_config
+from model.network import OUTPUT_NAMES, RiskPredictor, preset_config, preset_for_features
 from model.synthetic import synthetic_features
 
 torch.set_num_threads(1)
@@ -43,9 +43,7 @@ def _torch_model_like_tiny(seed: int = 0) -> RiskPredictor:
 
     fcfg = FeatureConfig()
     torch.manual_seed(seed)
-    return RiskPredictor(
-        preset_config("tiny", history_steps=fcfg.history, future_steps=fcfg.future, hist_dt=fcfg.dt)
-    ).eval()
+    return RiskPredictor(preset_for_features("tiny", fcfg)).eval()
 
 
 def _check_parity(model: RiskPredictor, session) -> None:

@@ -9,8 +9,10 @@ import pytest
 
 from model import polylines as P
 from model.features import (
+    AGENT_ATTR_DIM,
     AGENT_HIST_CHANNELS,
     FEATURE_NAMES,
+    MAP_ATTR_DIM,
     POLYLINE_TYPES,
     FeatureConfig,
     Polyline,
@@ -117,11 +119,11 @@ def test_shapes_dtypes_and_names():
         "agent_hist": ((b, n, CFG.history, 6), np.float32),
         "agent_hist_mask": ((b, n, CFG.history), np.bool_),
         "agent_pose": ((b, n, 3), np.float32),
-        "agent_attr": ((b, n, 2 + len(AGENT_TYPES)), np.float32),
+        "agent_attr": ((b, n, AGENT_ATTR_DIM), np.float32),
         "agent_mask": ((b, n), np.bool_),
         "map_points": ((b, m, CFG.polyline_points, 2), np.float32),
         "map_pose": ((b, m, 3), np.float32),
-        "map_attr": ((b, m, len(POLYLINE_TYPES)), np.float32),
+        "map_attr": ((b, m, MAP_ATTR_DIM), np.float32),
         "map_mask": ((b, m), np.bool_),
     }
     for name, (shape, dtype) in expect.items():

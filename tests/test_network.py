@@ -234,3 +234,16 @@ def test_conflict_head_switch() -> None:
     assert out["conflict_logit"].shape == (2, 4) and np.isfinite(out["conflict_logit"]).all()
     without = _run(_model(8, use_conflict_head=False), f)
     assert "conflict_logit" not in without and without["traj"].shape == out["traj"].shape
+
+
+def test_preset_for_features_derives_every_shape_field_from_the_feature_config():
+    from model.features import AGENT_ATTR_DIM, AGENT_HIST_CHANNELS, MAP_ATTR_DIM, FeatureConfig
+    from model.network import SHAPE_FIELDS, preset_for_features
+
+    fcfg = FeatureConfig(history=7, future=12, dt=0.2)
+    cfg = preset_for_features("tiny", fcfg, use_conflict_head=False)
+    derived = (fcfg.history, fcfg.future, fcfg.dt, AGENT_HIST_CHANNELS, AGENT_ATTR_DIM, MAP_ATTR_DIM)
+    assert tuple(getattr(cfg, f) for f in SHAPE_FIELDS) == derived
+    assert cfg.use_conflict_head is False and cfg.hidden == preset_config("tiny").hidden
+    with pytest.raises(ValueError, match="future_steps come from the FeatureConfig"):
+        preset_for_features("tiny", fcfg, future_steps=5)

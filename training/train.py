@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from model.features import FeatureConfig, feature_config_dict
-from model.network import INPUT_NAMES, ModelConfig, RiskPredictor, preset_config
+from model.network import INPUT_NAMES, ModelConfig, RiskPredictor, preset_for_features
 from training.dataset import make_loader, to_device
 from training.evaluate import evaluate_batches
 from training.losses import LossConfig, wta_loss
@@ -81,11 +81,9 @@ class TrainConfig:
 
 def model_config_for(cfg: TrainConfig, fcfg: FeatureConfig) -> ModelConfig:
     """The preset sized to the feature config (H, F, dt; attribute widths come from model.features)."""
-    return preset_config(
+    return preset_for_features(
         cfg.preset,
-        history_steps=fcfg.history,
-        future_steps=fcfg.future,
-        hist_dt=fcfg.dt,
+        fcfg,
         use_risk_cross_attention=cfg.use_risk_cross_attention,
         use_conflict_head=cfg.use_conflict_head,
     )
