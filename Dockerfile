@@ -6,7 +6,8 @@
 #                     --build-arg ONNXRUNTIME_PACKAGE=onnxruntime-gpu==1.32.0 .
 #   run:            docker run -p 8000:8000 -p 50051:50051 riskscreen [serve options]
 #
-# Only the service's runtime dependencies are installed (service/requirements.txt; no torch).
+# Only the service's runtime dependencies are installed (service/requirements.txt: no torch,
+# matplotlib, pandas or grpcio-tools), at the versions pinned in constraints.txt.
 # tests/test_service_docker.py runs this file's `python -m ...` RUN lines in a fresh virtual
 # environment and serves from it, so keep each install a single `RUN python -m pip install` line.
 ARG BASE_IMAGE=python:3.11-slim
@@ -28,18 +29,23 @@ RUN command -v python3.11 >/dev/null 2>&1 || (apt-get update \
 RUN python3.11 -m venv /opt/venv
 
 WORKDIR /app
+# every install is constrained to the exact versions the test suite runs against (constraints.txt)
+COPY constraints.txt constraints.txt
 COPY service/requirements.txt service/requirements.txt
-RUN python -m pip install -r service/requirements.txt ${ONNXRUNTIME_PACKAGE}
+RUN python -m pip install -c constraints.txt -r service/requirements.txt ${ONNXRUNTIME_PACKAGE}
 # the database sink (serve --sink URL; imported only when it is set): store/requirements.txt
 COPY store/requirements.txt store/requirements.txt
-RUN python -m pip install -r store/requirements.txt
+RUN python -m pip install -c constraints.txt -r store/requirements.txt
 
 COPY proto/ proto/
 COPY risk_labels/ risk_labels/
 COPY model/ model/
 COPY service/ service/
 COPY store/ store/
+# gRPC stubs are generated here, at build time; grpcio-tools is needed for this step only
+RUN python -m pip install -c constraints.txt grpcio-tools
 RUN python -m service.grpc_stubs
+RUN python -m pip uninstall -y grpcio-tools
 
 RUN useradd --system --uid 10001 --no-create-home riskscreen
 USER riskscreen

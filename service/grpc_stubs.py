@@ -3,7 +3,9 @@
 Why generated, not committed: the .proto is the single source. `load()` regenerates the stubs
 with grpcio-tools whenever the .proto (or the grpcio-tools version) changed since the last
 generation, so a fresh clone needs no manual step. The Docker image runs `python -m
-service.grpc_stubs` at build time, so the running container never writes to its code folder.
+service.grpc_stubs` at build time and then removes grpcio-tools: stubs stamped with the current
+.proto's digest are used as they are when grpcio-tools is not installed, so the running container
+never writes to its code folder.
 When the .proto is absent (an installed wheel carries only service/_generated) the existing
 stubs are used as they are.
 """
@@ -50,7 +52,7 @@ def generate(out_dir: Path) -> None:
         from grpc_tools import protoc
     except ImportError as exc:  # pragma: no cover - exercised only without grpcio-tools
         raise StubGenerationError(
-            "grpcio-tools is needed to generate the gRPC stubs (pip install -r service/requirements.txt)"
+            "grpcio-tools is needed to generate the gRPC stubs (pip install -c constraints.txt grpcio-tools)"
         ) from exc
     import grpc_tools
 
@@ -87,7 +89,11 @@ def ensure_generated() -> Path:
         raise StubGenerationError(f"neither {PROTO_ROOT / PROTO_FILE} nor generated stubs in {GENERATED_DIR}")
     stamp = _stamp()
     stamp_file = GENERATED_DIR / STAMP_NAME
-    if stamp_file.is_file() and stamp_file.read_text() == stamp:
+    old_stamp = stamp_file.read_text() if stamp_file.is_file() else ""
+    if old_stamp == stamp:
+        return GENERATED_DIR
+    if _tools_version() == "absent" and old_stamp.split(" ")[0] == stamp.split(" ")[0]:
+        # built from this very .proto (e.g. at image build time); grpcio-tools is not a runtime need
         return GENERATED_DIR
     staging = Path(tempfile.mkdtemp(prefix="_generated.", dir=SERVICE_DIR))
     try:

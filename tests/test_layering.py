@@ -167,15 +167,15 @@ def test_risk_labels_is_numpy_only():
 
 
 def _declared_distributions() -> set[str]:
-    """Distribution names in pyproject's dependencies and the `train` and `ray` extras (not
+    """Distribution names in pyproject's dependencies and the `train`, `analysis`, `db` and `ray` extras (not
     test-only ones; Ray is imported lazily, by the `--engine ray` modules only)."""
     import re
     import tomllib
 
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     extras = project["optional-dependencies"]
-    reqs = (list(project["dependencies"]) + list(extras["train"]) + list(extras["db"])
-            + list(extras["ray"]))
+    reqs = (list(project["dependencies"]) + list(extras["train"]) + list(extras["analysis"])
+            + list(extras["db"]) + list(extras["ray"]))
     return {re.split(r"[\s<>=!~\[;]", r, maxsplit=1)[0].lower().replace("_", "-") for r in reqs}
 
 

@@ -107,6 +107,8 @@ def test_dockerfile_recipe_installs_and_serves_in_a_fresh_venv(tmp_path):
     )
     installed = {p["name"].lower() for p in json.loads(listed.stdout)}
     assert "onnxruntime" in installed and "torch" not in installed
+    # lean: no training, plotting or stub-generation packages in the image
+    assert not installed & {"matplotlib", "pandas", "grpcio-tools", "onnx", "onnxscript"}, sorted(installed)
 
     model = build_test_model(tmp_path / "model.onnx")
     entry = df["entrypoint"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 from service_support import REPO
 
 from service import grpc_stubs
@@ -48,3 +49,29 @@ def test_a_fresh_checkout_without_stubs_generates_them_on_import(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "riskscreen.v1.RiskScorer"
     assert (tmp_path / "service" / "_generated" / "scoring_pb2.py").is_file()
+
+
+def test_stubs_of_the_current_proto_are_used_without_grpcio_tools(tmp_path, monkeypatch):
+    """The image removes grpcio-tools after generating: stubs stamped with the .proto's digest (by
+    any grpcio-tools version) are used as they are; stubs of another .proto would be regenerated."""
+    import shutil
+
+    grpc_stubs.ensure_generated()
+    gen = tmp_path / "_generated"
+    shutil.copytree(grpc_stubs.GENERATED_DIR, gen)
+    digest = grpc_stubs._stamp().split(" ")[0]
+    (gen / grpc_stubs.STAMP_NAME).write_text(f"{digest} grpcio-tools=0.0.1\n")
+    monkeypatch.setattr(grpc_stubs, "GENERATED_DIR", gen)
+    monkeypatch.setattr(grpc_stubs, "_tools_version", lambda: "absent")
+    calls = []
+    monkeypatch.setattr(grpc_stubs, "generate", lambda out: calls.append(out))
+    assert grpc_stubs.ensure_generated() == gen and not calls
+    (gen / grpc_stubs.STAMP_NAME).write_text("0" * 64 + " grpcio-tools=0.0.1\n")
+    monkeypatch.setattr(grpc_stubs, "SERVICE_DIR", tmp_path)
+
+    def refuse(out):
+        raise grpc_stubs.StubGenerationError("grpcio-tools is needed")
+
+    monkeypatch.setattr(grpc_stubs, "generate", refuse)
+    with pytest.raises(grpc_stubs.StubGenerationError, match="grpcio-tools"):
+        grpc_stubs.ensure_generated()
