@@ -314,3 +314,31 @@ def test_labels_from_table_scatters_rows():
     )
     with pytest.raises(ValueError, match="no rows"):
         labels_from_table(dataclasses.replace(rec, name="missing/x"), table, ["risk"])
+
+
+SHARD_CLASHES = [  # two files whose shards would share a name
+    (("r1/DR_X/vehicle_tracks_000.csv", "r2/DR_X/vehicle_tracks_000.csv"), "DR_X__vehicle_tracks_000.npz"),
+    (("r/DR_X/vehicle_tracks_000.csv", "r/DR_X/vehicle_tracks_000.csv.gz"), "DR_X__vehicle_tracks_000.npz"),
+    (("r/a__b/c.csv", "r/a/b__c.csv"), "a__b__c.npz"),  # "/" becomes "__" in shard names
+]
+
+
+@pytest.mark.parametrize("rels, shard", SHARD_CLASHES)
+def test_colliding_shard_names_are_refused_before_anything_is_built(tmp_path, rels, shard):
+    from training.screen import window_shards
+
+    files = []
+    for rel in rels:
+        f = tmp_path / rel
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_bytes(b"")  # never read: the names clash first
+        files.append(f)
+    roots = sorted({tmp_path / rel.split("/")[0] for rel in rels})
+    cache = tmp_path / "cache"
+    match = rf"{files[0].name}.* and .*{files[1].name} would both be cached as {shard}|" \
+            rf"{files[1].name}.* and .*{files[0].name} would both be cached as {shard}"
+    with pytest.raises(ValueError, match=match):
+        build_cache(roots, cache, progress=False)
+    with pytest.raises(ValueError, match=match):
+        window_shards(roots, cache, CFG, progress=False)
+    assert not cache.exists()

@@ -92,12 +92,13 @@ def build_cache_with_ray(
     from model.features import FeatureConfig
     from risk_labels.config import RiskLabelConfig
     from risk_labels.pipeline import collect_files
-    from training.cache import config_hash, file_fingerprint
+    from training.cache import check_shard_names, config_hash, file_fingerprint
 
     t0 = time.perf_counter()
     risk_cfg = risk_cfg or RiskLabelConfig()
     feature_cfg = feature_cfg or FeatureConfig()
     files = collect_files(paths)
+    check_shard_names(files, cache_dir)
     cache_dir = Path(cache_dir)
     config = {"feature_config_hash": config_hash(feature_cfg), "risk_config_hash": config_hash(risk_cfg),
               "labels": file_fingerprint(labels_parquet),

@@ -255,7 +255,14 @@ def window_shards(paths: Sequence[str | Path], cache_dir: str | Path, feature_cf
     physics labels computed or taken from `labels_table`) and kept for next time.
     """
     from risk_labels.recordings import find_recording_files
-    from training.cache import build_cache, config_hash, file_fingerprint, read_shard_meta, shard_path
+    from training.cache import (
+        build_cache,
+        check_shard_names,
+        config_hash,
+        file_fingerprint,
+        read_shard_meta,
+        shard_path,
+    )
 
     files: list[Path] = []
     for p in paths:
@@ -265,12 +272,7 @@ def window_shards(paths: Sequence[str | Path], cache_dir: str | Path, feature_cf
     files = sorted(set(files))
     if not files:
         raise FileNotFoundError(f"no recording files under {', '.join(str(p) for p in paths)}")
-    owner: dict[Path, Path] = {}
-    for f in files:  # two files may not share one shard (same <scenario>/<stem> in two folders)
-        shard = shard_path(cache_dir, f)
-        if shard in owner:
-            raise ValueError(f"{owner[shard]} and {f} would both be cached as {shard.name}")
-        owner[shard] = f
+    check_shard_names(files, cache_dir)  # two files may not share one shard (same <scenario>/<stem>)
     want = config_hash(feature_cfg)
     ready: dict[Path, tuple[Path, int]] = {}
     for f in files:
