@@ -209,24 +209,27 @@ class ServerHandle:
             time.sleep(STOP_POLL_S)
         return self
 
+    def _live(self) -> Running:
+        """The running server; RuntimeError (not an assert, which -O removes) before start()."""
+        if self._running is None or self._loop is None:
+            raise RuntimeError("the server is not running (call start() first)")
+        return self._running
+
     @property
     def core(self) -> Any:
-        assert self._running is not None
-        return self._running.core
+        return self._live().core
 
     @property
     def http_url(self) -> str:
-        assert self._running is not None
-        return f"http://{self.cfg.host}:{self._running.http_port}"
+        return f"http://{self.cfg.host}:{self._live().http_port}"
 
     @property
     def grpc_target(self) -> str:
-        assert self._running is not None
-        return f"{self.cfg.host}:{self._running.grpc_port}"
+        return f"{self.cfg.host}:{self._live().grpc_port}"
 
     def call(self, fn: Any, *args: Any) -> Any:
         """Run `fn(*args)` on the server's loop thread and return its result (for test hooks)."""
-        assert self._loop is not None
+        self._live()
         fut: Any = asyncio.run_coroutine_threadsafe(_as_coro(fn, *args), self._loop)
         return fut.result(30)
 
