@@ -393,22 +393,34 @@ class RiskPredictor(nn.Module):
         map_attr: Tensor,
         map_mask: Tensor,
     ) -> dict[str, Tensor]:
-        cfg = self.cfg
-        B, N, H = agent_hist.shape[0], agent_hist.shape[1], agent_hist.shape[2]
-        K = cfg.num_modes
+        K = self.cfg.num_modes
         hist_mask = agent_hist_mask & agent_mask.unsqueeze(-1)
         x_hist, x_map = self._embed(agent_hist, agent_attr, map_points, map_attr)
+        x_hist, hpose, t = self._temporal(x_hist, agent_hist, hist_mask)
+        x_agent, rel_aa, aa_mask = self._interact(x_hist[:, :, agent_hist.shape[2] - 1], x_map, agent_hist,
+                                                  agent_pose, agent_mask, map_pose, map_mask)
+        # 4. mode tokens [B, K, N, d] (mode-major so agent-agent attention runs per mode)
+        x = x_agent.unsqueeze(1) + self.mode_queries.reshape(1, K, 1, -1)
+        tok = self._refine(x, x_hist, hpose, t, hist_mask, rel_aa, aa_mask)
+        return self._decode(tok, x_agent, agent_hist, agent_mask)
 
-        # 2. temporal attention over each agent's history (all steps share the agent's frame)
+    def _temporal(self, x_hist: Tensor, agent_hist: Tensor, hist_mask: Tensor
+                  ) -> tuple[Tensor, Tensor, Tensor]:
+        """2. temporal attention over each agent's history (all steps share the agent's frame);
+        returns the attended history tokens [B, N, H, d], step poses [B, N, H, 4], step times [H]."""
+        B, N, H = agent_hist.shape[:3]
         hpose = self._history_poses(agent_hist)  # [B, N, H, 4]
         t = self._step_times(agent_hist)
         dt = (t.unsqueeze(0) - t.unsqueeze(1)).expand(B, N, H, H)  # sender - receiver
-        rel_t = self.rel_temporal(relative_features(hpose, hpose, dt, cfg.distance_scale))
+        rel_t = self.rel_temporal(relative_features(hpose, hpose, dt, self.cfg.distance_scale))
         t_mask = hist_mask.unsqueeze(-2).expand(B, N, H, H)
-        x_hist = self.temporal_attn(x_hist, x_hist, rel_t, t_mask)
-        x_agent = x_hist[:, :, H - 1]  # [B, N, d]
+        return self.temporal_attn(x_hist, x_hist, rel_t, t_mask), hpose, t
 
-        # 3. agent-map, agent-agent (scene frame poses; agent pairs also see relative velocity)
+    def _interact(self, x_agent: Tensor, x_map: Tensor, agent_hist: Tensor, agent_pose: Tensor,
+                  agent_mask: Tensor, map_pose: Tensor, map_mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """3. agent-map, agent-agent (scene frame poses; agent pairs also see relative velocity);
+        returns agent tokens [B, N, d], the agent-pair encoding [B, N, N, c] and its mask."""
+        cfg = self.cfg
         apose = pose_from_xyh(agent_pose)
         mpose = pose_from_xyh(map_pose)
         rel_am = self.rel_map(relative_features(apose, mpose, None, cfg.distance_scale))
@@ -418,16 +430,18 @@ class RiskPredictor(nn.Module):
         rel_aa = self.rel_agent(relative_features(apose, apose, None, cfg.distance_scale, vel, vel,
                                                   cfg.speed_scale))  # [B, N, N, c]
         aa_mask = agent_mask.unsqueeze(-1) & agent_mask.unsqueeze(-2)
-        x_agent = self.agent_attn(x_agent, x_agent, rel_aa, aa_mask)
+        return self.agent_attn(x_agent, x_agent, rel_aa, aa_mask), rel_aa, aa_mask
 
-        # 4. mode tokens [B, K, N, d] (mode-major so agent-agent attention runs per mode)
-        x = x_agent.unsqueeze(1) + self.mode_queries.reshape(1, K, 1, -1)
-
-        # 5. cascaded refinement
+    def _refine(self, x: Tensor, x_hist: Tensor, hpose: Tensor, t: Tensor, hist_mask: Tensor,
+                rel_aa: Tensor, aa_mask: Tensor) -> Tensor:
+        """5. cascaded refinement of the mode tokens x [B, K, N, d]: agent-agent per mode, the
+        agent's own history, then its K modes; returns [B, N, K, d]."""
+        B, K, N = x.shape[:3]
+        H = x_hist.shape[2]
         origin = torch.zeros_like(hpose[:, :, :1])
         origin = torch.cat([origin[..., :2], torch.ones_like(origin[..., :1]), origin[..., 3:]], dim=-1)
         dt_h = t.reshape(1, 1, 1, H).expand(B, N, 1, H)  # history step time - now
-        rel_h = self.rel_hist(relative_features(origin, hpose, dt_h, cfg.distance_scale))  # [B,N,1,H,c]
+        rel_h = self.rel_hist(relative_features(origin, hpose, dt_h, self.cfg.distance_scale))  # [B,N,1,H,c]
         h_mask = hist_mask.unsqueeze(-2).expand(B, N, K, H)
         rel_aa_k = rel_aa.unsqueeze(1)  # [B, 1, N, N, c], broadcast over modes
         aa_mask_k = aa_mask.unsqueeze(1).expand(B, K, N, N)
@@ -439,8 +453,7 @@ class RiskPredictor(nn.Module):
             xn = hist_l(xn, x_hist, rel_h, h_mask)  # senders: the agent's own history
             xn = mode_l(xn, xn, None, None)  # all K modes of one agent see each other
             x = xn.transpose(1, 2)
-        tok = x.transpose(1, 2)  # [B, N, K, d]
-        return self._decode(tok, x_agent, agent_hist, agent_mask)
+        return x.transpose(1, 2)  # [B, N, K, d]
 
     def _decode(self, tok: Tensor, x_agent: Tensor, agent_hist: Tensor,
                 agent_mask: Tensor) -> dict[str, Tensor]:
