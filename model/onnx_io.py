@@ -56,12 +56,14 @@ def create_session(
     providers: Sequence[str] = ("CPUExecutionProvider",),
     optimization: str = "all",
     log_severity: int = 3,
+    session_config: Mapping[str, str] | None = None,
 ) -> Any:
     """An onnxruntime InferenceSession over `path`.
 
     threads / inter_op_threads: intra- / inter-op thread counts (0 = onnxruntime's default);
     providers: preferred execution providers (those not available are skipped, CPU is the fallback);
-    optimization: graph optimisation level, one of disable | basic | extended | all.
+    optimization: graph optimisation level, one of disable | basic | extended | all;
+    session_config: onnxruntime session config entries (e.g. "session.intra_op.allow_spinning": "0").
     """
     import onnxruntime as ort
 
@@ -77,6 +79,8 @@ def create_session(
         opts.inter_op_num_threads = inter_op_threads
     opts.graph_optimization_level = getattr(ort.GraphOptimizationLevel, _OPT_LEVELS[optimization])
     opts.log_severity_level = log_severity
+    for key, value in (session_config or {}).items():
+        opts.add_session_config_entry(key, str(value))
     try:
         return ort.InferenceSession(str(path), opts, providers=choose_providers(providers))
     except Exception as exc:  # noqa: BLE001 - onnxruntime raises several unrelated types

@@ -153,6 +153,10 @@ def test_create_session_errors_and_options(tiny, tmp_path):
         create_session(junk)
     with pytest.raises(ValueError, match="optimization"):
         create_session(tiny, optimization="max")
+    spin = "session.intra_op.allow_spinning"
     s = create_session(tiny, threads=1, inter_op_threads=1, providers=("NoSuchProvider",),
-                       optimization="basic")
+                       optimization="basic", session_config={spin: "0"})
     assert s.get_providers() == ["CPUExecutionProvider"]
+    opts = s.get_session_options()
+    assert opts.intra_op_num_threads == 1 and opts.get_session_config_entry(spin) == "0"
+    assert str(opts.graph_optimization_level).endswith("ORT_ENABLE_BASIC")
