@@ -180,31 +180,20 @@ class OnnxScreener:
     `decode_outputs` (with the model's combiner) -> the model columns of the ranked table."""
 
     def __init__(self, path: str | Path, cfg: ScreenConfig) -> None:
-        import onnxruntime as ort
-
-        from model.features import FeatureConfig
-        from model.fusion import combiner_from_metadata
+        from model.onnx_io import OnnxModelError, open_model
 
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"model {self.path} does not exist")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = cfg.threads
-        opts.inter_op_num_threads = 1
         try:
-            self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ValueError(f"model {self.path}: onnxruntime cannot load it ({exc})") from None
-        meta = self.session.get_modelmeta().custom_metadata_map
-        raw = meta.get("riskscreen.feature_config")
-        if raw is None:
-            raise ValueError(f"model {self.path}: no riskscreen.feature_config metadata "
-                             "(not a riskscreen export)")
-        fields = {f.name for f in dataclasses.fields(FeatureConfig)}
-        self.feature_cfg = FeatureConfig(**{k: v for k, v in json.loads(raw).items() if k in fields})
-        self.combiner = combiner_from_metadata({k[len("riskscreen."):]: v for k, v in meta.items()
-                                                if k.startswith("riskscreen.")})
-        self.training_recordings = set(json.loads(meta.get("riskscreen.training_recordings", "[]")))
+            model = open_model(self.path, threads=cfg.threads, inter_op_threads=1)
+        except OnnxModelError as exc:
+            raise ValueError(f"model {exc}") from None
+        self.session = model.session
+        self.metadata = model.metadata
+        self.feature_cfg = model.feature_config
+        self.combiner = model.combiner
+        self.training_recordings = model.training_recordings
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
         self.cfg = cfg
@@ -266,7 +255,14 @@ def window_shards(paths: Sequence[str | Path], cache_dir: str | Path, feature_cf
     physics labels computed or taken from `labels_table`) and kept for next time.
     """
     from risk_labels.recordings import find_recording_files
-    from training.cache import build_cache, config_hash, file_fingerprint, read_shard_meta, shard_path
+    from training.cache import (
+        build_cache,
+        check_shard_names,
+        config_hash,
+        file_fingerprint,
+        read_shard_meta,
+        shard_path,
+    )
 
     files: list[Path] = []
     for p in paths:
@@ -276,12 +272,7 @@ def window_shards(paths: Sequence[str | Path], cache_dir: str | Path, feature_cf
     files = sorted(set(files))
     if not files:
         raise FileNotFoundError(f"no recording files under {', '.join(str(p) for p in paths)}")
-    owner: dict[Path, Path] = {}
-    for f in files:  # two files may not share one shard (same <scenario>/<stem> in two folders)
-        shard = shard_path(cache_dir, f)
-        if shard in owner:
-            raise ValueError(f"{owner[shard]} and {f} would both be cached as {shard.name}")
-        owner[shard] = f
+    check_shard_names(files, cache_dir)  # two files may not share one shard (same <scenario>/<stem>)
     want = config_hash(feature_cfg)
     ready: dict[Path, tuple[Path, int]] = {}
     for f in files:
