@@ -7,16 +7,21 @@ clear error per bad field.
 
 from __future__ import annotations
 
+import asyncio
 import json
+import logging
 import math
+import re
 import time
 import uuid
 from typing import Any
 
+import numpy as np
 import orjson
 from fastapi import FastAPI, Request
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
+from starlette.requests import ClientDisconnect
 
 from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, QueueFull, ScoringCore
 from service.logs import log_request
@@ -24,10 +29,72 @@ from service.logs import log_request
 REQUEST_ID_HEADER = "x-request-id"
 TIMEOUT_HEADER = "x-request-timeout"
 MAX_TIMEOUT_S = 3600.0
+MAX_JSON_DEPTH = 64
+"""Deepest nesting of arrays/objects a /score body may have (a segment needs 7); checked on the
+bytes before parsing, so a deeply nested body never reaches a recursive parser."""
+DISCONNECT_POLL_S = 0.05
+CLIENT_CLOSED = 499  # nginx's "client closed request": logged and counted, never sent
+
+log = logging.getLogger("riskscreen.service")
 
 
 class PayloadTooLarge(Exception):
     pass
+
+
+class ClientGone(Exception):
+    """The HTTP client disconnected before its answer was ready: nothing more is computed."""
+
+
+class WrongContentType(Exception):
+    pass
+
+
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.S)
+_OPENERS = np.frombuffer(b"[{", np.uint8)
+_CLOSERS = np.frombuffer(b"]}", np.uint8)
+
+
+def _outside_strings(body: bytes) -> bytes:
+    """The body with every JSON string emptied, so brackets and colons in text do not count."""
+    return _JSON_STRING.sub(b'""', body) if b'"' in body else body
+
+
+def json_nesting_depth(stripped: bytes) -> int:
+    """Deepest array/object nesting of a JSON text (strings already emptied); vectorised."""
+    arr = np.frombuffer(stripped, np.uint8)
+    brackets = arr[np.isin(arr, np.concatenate([_OPENERS, _CLOSERS]))]
+    if brackets.size == 0:
+        return 0
+    steps = np.where(np.isin(brackets, _OPENERS), 1, -1).astype(np.int64)
+    return int(np.cumsum(steps).max())
+
+
+def _count_parsed_keys(value: Any) -> int:
+    """Keys of the objects in a parsed JSON value. A list is looked into only when its first
+    member is an object or a list of non-scalars, so coordinate lists cost nothing; a list that
+    hides an object further in is undercounted, which only sends the body down the exact path."""
+    n, stack = 0, [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, dict):
+            n += len(v)
+            stack.extend(v.values())
+        elif isinstance(v, list) and v:
+            first = v[0]
+            nested = isinstance(first, list) and first and isinstance(first[0], dict | list)
+            if isinstance(first, dict) or nested:
+                stack.extend(v)
+    return n
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise InputError.one("body", f"duplicate key {key!r} in a JSON object", "json_duplicate_key")
+        out[key] = value
+    return out
 
 
 def _error(
@@ -60,11 +127,71 @@ async def _read_body(request: Request, limit: int) -> bytes:
 
 def _load_json(body: bytes) -> Any:
     """orjson for speed; the standard parser as the fallback, which reads NaN / Infinity literals
-    so that validation can name the field they are in (and words other errors its own way)."""
+    so that validation can name the field they are in (and words other errors its own way).
+
+    Before parsing, the nesting depth is capped at MAX_JSON_DEPTH (a cheap scan of the bytes);
+    after it, duplicate object keys are refused: the colons outside strings must match the keys
+    parsed, and only when they do not is the body re-read key by key to name the duplicate."""
+    stripped = _outside_strings(body)
+    if stripped.count(b"[") + stripped.count(b"{") > MAX_JSON_DEPTH:
+        depth = json_nesting_depth(stripped)
+        if depth > MAX_JSON_DEPTH:
+            msg = f"JSON nested {depth} levels deep; at most {MAX_JSON_DEPTH} are allowed"
+            raise InputError.one("body", msg, "json_too_deep")
     try:
-        return orjson.loads(body)
+        payload = orjson.loads(body)
     except orjson.JSONDecodeError:
-        return json.loads(body)
+        payload = json.loads(body)
+    if stripped.count(b":") != _count_parsed_keys(payload):
+        json.loads(body, object_pairs_hook=_no_duplicate_keys)  # raises InputError naming the key
+    return payload
+
+
+def _check_content_type(request: Request) -> None:
+    raw = request.headers.get("content-type", "")
+    media = raw.split(";", 1)[0].strip().lower()
+    if media != "application/json" and not (media.startswith("application/") and media.endswith("+json")):
+        shown = f"{raw!r}" if raw else "none"
+        raise WrongContentType(f"Content-Type must be application/json, got {shown}")
+
+
+RAW_RECEIVE_KEY = "riskscreen.raw_receive"
+
+
+class _KeepRawReceive:
+    """Outermost ASGI middleware: keeps the server's own `receive` in the scope, because the
+    `@app.middleware("http")` wrapper hides a disconnect from `request.is_disconnected()`."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] == "http":
+            scope[RAW_RECEIVE_KEY] = receive
+        await self.app(scope, receive, send)
+
+
+async def client_disconnected(request: Request) -> bool:
+    """True once the HTTP client has gone away (never waits)."""
+    raw = request.scope.get(RAW_RECEIVE_KEY)
+    return await (Request(request.scope, raw) if raw is not None else request).is_disconnected()
+
+
+async def _unless_disconnected(request: Request, work: Any) -> Any:
+    """Await `work`, cancelling it (its queued segments are then never computed) if the client
+    disconnects meanwhile; ClientGone then."""
+    task = asyncio.ensure_future(work)
+    try:
+        while True:
+            done, _ = await asyncio.wait({task}, timeout=DISCONNECT_POLL_S)
+            if done:
+                return task.result()
+            if await client_disconnected(request):
+                task.cancel()
+                raise ClientGone("the client disconnected before its answer was ready")
+    finally:
+        if not task.done():
+            task.cancel()
 
 
 def dump_json(content: Any) -> bytes:
@@ -107,7 +234,12 @@ def create_app(core: ScoringCore) -> FastAPI:
         request.state.request_id = rid
         request.state.segments = 0
         t0 = time.perf_counter()
-        response = await call_next(request)
+        try:
+            response = await call_next(request)
+        except Exception as exc:  # noqa: BLE001 - answered, logged and counted like any other error
+            log.exception("unhandled error in %s %s (request_id %s)", request.method, request.url.path, rid)
+            request.state.error = f"internal error ({type(exc).__name__})"
+            response = _error(500, "INTERNAL", f"internal error; quote request id {rid}", rid)
         elapsed = time.perf_counter() - t0
         response.headers[REQUEST_ID_HEADER] = rid
         if request.url.path == "/score":
@@ -130,6 +262,7 @@ def create_app(core: ScoringCore) -> FastAPI:
         response_model=schemas.Result | list[schemas.Result],
         responses={
             413: {"model": schemas.ErrorInfo, "description": "payload larger than max_payload_bytes"},
+            415: {"model": schemas.ErrorInfo, "description": "Content-Type is not application/json"},
             422: {
                 "model": schemas.ErrorInfo,
                 "description": "invalid input: `detail` names each field and reason",
@@ -166,6 +299,7 @@ def create_app(core: ScoringCore) -> FastAPI:
     async def score(request: Request) -> Response:
         rid = request.state.request_id
         try:
+            _check_content_type(request)
             body = await _read_body(request, core.cfg.max_payload_bytes)
             try:
                 payload = _load_json(body)
@@ -176,7 +310,18 @@ def create_app(core: ScoringCore) -> FastAPI:
             prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
             prepared = [core.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
             request.state.segments = len(prepared)
-            scored = await core.score(prepared, core.deadline_from_timeout(timeout))
+            if await client_disconnected(request):
+                raise ClientGone("the client disconnected before its segments were queued")
+            scored = await _unless_disconnected(
+                request, core.score(prepared, core.deadline_from_timeout(timeout))
+            )
+        except (ClientGone, ClientDisconnect) as exc:
+            request.state.error = str(exc) or "the client disconnected while sending the body"
+            return Response(status_code=CLIENT_CLOSED)  # nobody reads it; logged and counted as 499
+        except WrongContentType as exc:
+            request.state.error = str(exc)
+            core.metrics.rejections.labels("unsupported_media_type").inc()
+            return _error(415, "UNSUPPORTED_MEDIA_TYPE", str(exc), rid)
         except PayloadTooLarge as exc:
             request.state.error = str(exc)
             core.metrics.rejections.labels("payload_too_large").inc()
@@ -243,4 +388,5 @@ def create_app(core: ScoringCore) -> FastAPI:
         return doc
 
     app.openapi = openapi
+    app.add_middleware(_KeepRawReceive)  # added last = outermost
     return app
