@@ -68,7 +68,9 @@ class ServiceConfig:
     )
     intra_op_threads: int = _knob(0, "onnxruntime intra-op threads (0 = onnxruntime's default)")
     warmup: bool = _knob(True, "run every shape bucket once before reporting ready")
-    drain_grace_s: float = _knob(30.0, "s after SIGTERM to answer queued work before exiting anyway")
+    drain_grace_s: float = _knob(
+        20.0, "s after SIGTERM to answer queued work before exiting anyway (idle streams end at once)"
+    )
     retry_after_s: int = _knob(1, "Retry-After seconds sent with 503 responses")
     log_level: str = _knob("info", "log level (debug, info, warning, error)")
     sink: str = _knob("", "database URL every scored segment is written to (sqlite:///PATH or "

@@ -6,11 +6,13 @@ Runs on the same event loop as the HTTP server and shares its ScoringCore (one q
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 import uuid
 from typing import Any
 
 import grpc
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -20,6 +22,7 @@ from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, 
 from service.logs import log_request
 
 pb2, pb2_grpc = grpc_stubs.load()
+log = logging.getLogger("riskscreen.service")
 
 SERVICE_NAME = pb2.DESCRIPTOR.services_by_name["RiskScorer"].full_name
 REQUEST_ID_KEY = "x-request-id"
@@ -31,7 +34,6 @@ _STATUS = {
     DeadlineExceeded: grpc.StatusCode.DEADLINE_EXCEEDED,
     ComputeFailed: grpc.StatusCode.INTERNAL,
 }
-_ANSWERABLE = tuple(_STATUS)
 
 
 def _request_id(context: grpc.aio.ServicerContext) -> str:
@@ -47,9 +49,76 @@ def _deadline(core: ScoringCore, context: grpc.aio.ServicerContext) -> float:
     return core.deadline_from_timeout(default if remaining is None else min(remaining, default))
 
 
+class MessageTooLarge(Exception):
+    """A message over max_payload_bytes (RESOURCE_EXHAUSTED, per stream message where possible)."""
+
+
+_STATUS[MessageTooLarge] = grpc.StatusCode.RESOURCE_EXHAUSTED
+_ANSWERABLE = tuple(_STATUS)
+TRANSPORT_SLACK_BYTES = 1024 * 1024
+
+
+def transport_limit(max_payload_bytes: int) -> int:
+    """What gRPC itself receives: twice max_payload_bytes plus 1 MiB, so a message somewhat over
+    the limit is answered on its own (a stream goes on). Past this, gRPC ends the call with
+    RESOURCE_EXHAUSTED before the server sees the message, and results not yet sent are lost."""
+    return 2 * max_payload_bytes + TRANSPORT_SLACK_BYTES
+
+
+def _cancel_status(context: grpc.aio.ServicerContext) -> grpc.StatusCode:
+    """Why a handler was cancelled: its deadline passed, or the client went away."""
+    remaining = context.time_remaining()
+    return grpc.StatusCode.DEADLINE_EXCEEDED if remaining is not None and remaining <= 0 else (
+        grpc.StatusCode.CANCELLED
+    )
+
+
+def _decode(cls: Any, raw: bytes, limit: int, what: str) -> Any:
+    """Raw request bytes -> a message: MessageTooLarge or InputError instead of UNKNOWN."""
+    if len(raw) > limit:
+        raise MessageTooLarge(f"{what} message of {len(raw)} bytes exceeds max_payload_bytes={limit}")
+    try:
+        return cls.FromString(raw)
+    except DecodeError:
+        raise InputError.one("message", f"not a valid {cls.DESCRIPTOR.full_name} protobuf message") from None
+
+
+def _leading_id(raw: bytes) -> str:
+    """The id of a Segment message not worth decoding whole (too large): field 1, when it comes
+    first, as serializers write it; "" otherwise."""
+    if not raw or raw[0] != 0x0A:  # field 1, length-delimited
+        return ""
+    length, shift, pos = 0, 0, 1
+    while pos < min(len(raw), 6):
+        byte = raw[pos]
+        length |= (byte & 0x7F) << shift
+        pos += 1
+        if not byte & 0x80:
+            break
+        shift += 7
+    if length > 256 or pos + length > len(raw):
+        return ""
+    try:
+        return raw[pos : pos + length].decode("utf-8")
+    except UnicodeDecodeError:
+        return ""
+
+
 class RiskScorer(pb2_grpc.RiskScorerServicer):
+    """Both RPCs take raw bytes (see `_method_handlers`): decoding errors are answered per call or
+    per stream message, never as UNKNOWN. `end_streams()` ends open streams during a drain."""
+
     def __init__(self, core: ScoringCore) -> None:
         self.core = core
+        self.closing = False
+        self._readers: set[asyncio.Task] = set()
+
+    def end_streams(self) -> int:
+        """Stop reading every open stream: each answers what it owes, then ends UNAVAILABLE."""
+        self.closing = True
+        for reader in list(self._readers):
+            reader.cancel()
+        return len(self._readers)
 
     def _prepare(self, message: Any, index: int | None) -> tuple[Any, int]:
         prefix = f"segments[{index}]." if index is not None else ""
@@ -57,13 +126,15 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         parsed = self.core.parse(segment_to_dict(message, prefix), prefix=loc)[0]
         return self.core.to_segment(parsed, prefix)
 
-    async def Score(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+    async def Score(self, raw: bytes, context: grpc.aio.ServicerContext) -> Any:
         rid = _request_id(context)
         await context.send_initial_metadata(((REQUEST_ID_KEY, rid),))
         t0 = time.perf_counter()
         status, message = grpc.StatusCode.OK, ""
-        n = len(request.segments)
+        n = 0
         try:
+            request = _decode(pb2.ScoreRequest, raw, self.core.cfg.max_payload_bytes, "ScoreRequest")
+            n = len(request.segments)
             if n == 0:
                 raise InputError.one("segments", "at least one segment is required")
             if n > self.core.cfg.max_segments_per_request:
@@ -80,6 +151,13 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
             status, message = _STATUS[type(exc)], str(exc)
             if isinstance(exc, InputError):
                 self.core.metrics.rejections.labels("invalid").inc()
+        except asyncio.CancelledError:
+            status = _cancel_status(context)
+            message = "deadline passed" if status is grpc.StatusCode.DEADLINE_EXCEEDED else "client cancelled"
+            raise
+        except Exception:  # noqa: BLE001 - answered INTERNAL without internals, logged with them
+            log.exception("unhandled error in Score (request_id %s)", rid)
+            status, message = grpc.StatusCode.INTERNAL, f"internal error; quote request id {rid}"
         finally:
             elapsed = time.perf_counter() - t0
             self.core.metrics.request_seconds.labels("grpc").observe(elapsed)
@@ -97,9 +175,12 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
             await context.abort(status, message)
         return response
 
-    async def _score_message(self, message: Any, deadline: float) -> Any:
-        """One stream message -> a Result (an error Result for anything answerable)."""
+    async def _score_message(self, raw: bytes, deadline: float) -> Any:
+        """One stream message -> a Result (an error Result for anything wrong with it)."""
+        segment_id = ""
         try:
+            message = _decode(pb2.Segment, raw, self.core.cfg.max_payload_bytes, "Segment")
+            segment_id = message.id
             prepared = self._prepare(message, None)
             scored = await self.core.score_one(prepared, deadline)
             return scored_to_result(pb2, scored, self.core.runtime.version)
@@ -107,7 +188,12 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
             field = exc.field if isinstance(exc, InputError) else ""
             if isinstance(exc, InputError):
                 self.core.metrics.rejections.labels("invalid").inc()
-            return error_result(pb2, message.id, _STATUS[type(exc)].name, str(exc), field)
+            if isinstance(exc, MessageTooLarge):
+                segment_id = _leading_id(raw)
+            return error_result(pb2, segment_id, _STATUS[type(exc)].name, str(exc), field)
+        except Exception:  # noqa: BLE001 - one bad message must not end the stream
+            log.exception("unhandled error in a ScoreStream message")
+            return error_result(pb2, segment_id, "INTERNAL", "internal error scoring this message")
 
     async def ScoreStream(self, request_iterator: Any, context: grpc.aio.ServicerContext):
         rid = _request_id(context)
@@ -117,6 +203,13 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         # results go back in arrival order; at most max_stream_in_flight are being scored at once
         pending: asyncio.Queue[asyncio.Task | None] = asyncio.Queue(maxsize=core.cfg.max_stream_in_flight)
         counts = {"segments": 0, "errors": 0}
+        status, detail = grpc.StatusCode.OK, None
+        if self.closing:
+            status, detail = grpc.StatusCode.UNAVAILABLE, "the server is shutting down; retry elsewhere"
+            context.set_code(status)
+            context.set_details(detail)
+            core.metrics.streams.labels(status.name).inc()
+            return
 
         async def read_all() -> None:
             try:
@@ -128,7 +221,7 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                 await pending.put(None)
 
         reader = asyncio.ensure_future(read_all())
-        status = grpc.StatusCode.OK
+        self._readers.add(reader)
         try:
             while True:
                 task = await pending.get()
@@ -141,11 +234,28 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                 else:
                     core.metrics.requests.labels("grpc-stream", "OK").inc()
                 yield result
-            await reader  # surfaces a broken request stream
+            # every owed result is sent; now say why the stream ends
+            if reader.cancelled() and self.closing:
+                status, detail = grpc.StatusCode.UNAVAILABLE, "the server is shutting down; retry elsewhere"
+            elif reader.exception() is not None:
+                exc = reader.exception()
+                code = getattr(exc, "code", None)
+                status = code() if callable(code) else grpc.StatusCode.INTERNAL
+                detail = "the request stream failed"
+                log.warning("ScoreStream %s: request stream failed: %r", rid, exc)
+            if status is not grpc.StatusCode.OK:
+                context.set_code(status)
+                context.set_details(detail)
         except asyncio.CancelledError:
-            status = grpc.StatusCode.CANCELLED
+            status = _cancel_status(context)
             raise
+        except Exception:  # noqa: BLE001 - logged with internals, answered without
+            log.exception("unhandled error in ScoreStream (request_id %s)", rid)
+            status, detail = grpc.StatusCode.INTERNAL, f"internal error; quote request id {rid}"
+            context.set_code(status)
+            context.set_details(detail)
         finally:
+            self._readers.discard(reader)
             reader.cancel()
             while not pending.empty():
                 leftover = pending.get_nowait()
@@ -153,6 +263,8 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                     leftover.cancel()
             elapsed = time.perf_counter() - t0
             core.metrics.request_seconds.labels("grpc-stream").observe(elapsed)
+            core.metrics.streams.labels(status.name).inc()
+            errors = f"{counts['errors']} error results" if counts["errors"] else None
             log_request(
                 protocol="grpc",
                 method="ScoreStream",
@@ -160,19 +272,35 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                 code=status.name,
                 seconds=elapsed,
                 segments=counts["segments"],
-                error=f"{counts['errors']} error results" if counts["errors"] else None,
+                error="; ".join(e for e in (detail, errors) if e) or None,
             )
+
+
+def _method_handlers(scorer: RiskScorer) -> dict[str, Any]:
+    """RiskScorer's methods with raw-bytes requests (decoded by the handlers themselves)."""
+    return {
+        "Score": grpc.unary_unary_rpc_method_handler(
+            scorer.Score, request_deserializer=None, response_serializer=pb2.ScoreResponse.SerializeToString
+        ),
+        "ScoreStream": grpc.stream_stream_rpc_method_handler(
+            scorer.ScoreStream, request_deserializer=None, response_serializer=pb2.Result.SerializeToString
+        ),
+    }
 
 
 def create_grpc_server(core: ScoringCore, host: str, port: int) -> tuple[grpc.aio.Server, int, Any]:
     """(server, bound port, health servicer); call `await server.start()` on the serving loop."""
     options = [
-        ("grpc.max_receive_message_length", core.cfg.max_payload_bytes),
+        ("grpc.max_receive_message_length", transport_limit(core.cfg.max_payload_bytes)),
         ("grpc.max_send_message_length", max(core.cfg.max_payload_bytes, 64 * 1024 * 1024)),
         ("grpc.so_reuseport", 0),
     ]
     server = grpc.aio.server(options=options)
-    pb2_grpc.add_RiskScorerServicer_to_server(RiskScorer(core), server)
+    scorer = RiskScorer(core)
+    handlers = _method_handlers(scorer)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_registered_method_handlers(SERVICE_NAME, handlers)
+    server.riskscreen_scorer = scorer  # for the drain: service.server._drain calls end_streams()
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(

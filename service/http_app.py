@@ -239,10 +239,11 @@ def create_app(core: ScoringCore) -> FastAPI:
         except Exception as exc:  # noqa: BLE001 - answered, logged and counted like any other error
             log.exception("unhandled error in %s %s (request_id %s)", request.method, request.url.path, rid)
             request.state.error = f"internal error ({type(exc).__name__})"
+            request.state.unhandled = True
             response = _error(500, "INTERNAL", f"internal error; quote request id {rid}", rid)
         elapsed = time.perf_counter() - t0
         response.headers[REQUEST_ID_HEADER] = rid
-        if request.url.path == "/score":
+        if request.url.path == "/score" or getattr(request.state, "unhandled", False):
             metrics.request_seconds.labels("http").observe(elapsed)
             metrics.requests.labels("http", str(response.status_code)).inc()
             log_request(

@@ -82,6 +82,13 @@ class Metrics:
         self.segments_scored = Counter(
             "riskscreen_segments_scored", "Segments run through the model", registry=r
         )
+        self.streams = Counter(
+            "riskscreen_streams",
+            "ScoreStream calls ended, by gRPC status (unit: streams; their messages count in "
+            "riskscreen_requests_total{protocol=\"grpc-stream\"})",
+            ["code"],
+            registry=r,
+        )
         # the database sink (serve --sink, service/sink.py); zero without one
         self.sink_rows = Counter(
             "riskscreen_sink_rows",

@@ -3,8 +3,9 @@
 Start: load the model and maps, bind both ports (live at once), warm every shape bucket, then
 report ready. SIGTERM/SIGINT (or `ServerHandle.stop()`): readiness false and gRPC health
 NOT_SERVING at once, new work refused (503 / UNAVAILABLE), everything queued is scored and
-answered, then both servers stop; past `drain_grace_s` whatever is left is answered UNAVAILABLE
-and the process exits anyway.
+answered; then open streams send what they owe and end UNAVAILABLE, other open gRPC calls get
+FINAL_SEND_GRACE_S, and both servers stop. Past `drain_grace_s` whatever is left is answered
+UNAVAILABLE and the process exits anyway.
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ from service.logs import configure_logging, log_event
 from service.metrics import Metrics
 
 STOP_POLL_S = 0.02
+FINAL_SEND_GRACE_S = 2.0
+"""After the queue is drained and streams were told to end: time for open gRPC calls to send
+their last message; then the rest (e.g. health Watch streams) is cancelled."""
 
 
 class _Uvicorn(uvicorn.Server):
@@ -149,11 +153,16 @@ async def _drain(
     complete = await core.batcher.drained(cfg.drain_grace_s)
     if getattr(core, "sink", None) is not None:  # write (or spool) what the sink still holds
         await asyncio.get_running_loop().run_in_executor(None, core.sink.close, max(1.0, cfg.drain_grace_s))
-    # every accepted segment is answered now. gRPC first: open calls and streams get the rest of
-    # the grace period (new stream messages are answered UNAVAILABLE) while HTTP still answers
-    # 503; then HTTP closes its connections once their responses are written.
+    # every accepted segment is answered now. gRPC first: open streams send the results they owe
+    # and end UNAVAILABLE (an idle stream does not hold the exit); unary calls get the rest of
+    # the grace period while HTTP still answers 503; then HTTP closes its connections once their
+    # responses are written.
+    scorer = getattr(grpc_server, "riskscreen_scorer", None)
+    if scorer is not None:
+        scorer.end_streams()
+    # nothing is queued now, so what is still open only needs to send its last message
     left = max(0.5, cfg.drain_grace_s - (time.perf_counter() - t0))
-    await grpc_server.stop(grace=left)
+    await grpc_server.stop(grace=min(left, FINAL_SEND_GRACE_S))
     http.should_exit = True
     left = max(0.5, cfg.drain_grace_s - (time.perf_counter() - t0))
     with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):

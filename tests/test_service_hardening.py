@@ -4,6 +4,7 @@ Every test talks to a real server on loopback (in-process `ServerHandle` or a su
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import socket
 import time
@@ -147,3 +148,194 @@ def test_http_request_whose_client_went_away_is_never_computed(slow_server):
     with HttpClient(slow_server.http_url) as c:
         assert c.score(make_segment("stays"))["id"] == "stays"
     assert slow_server.core.batcher.segments_computed == before + 1
+
+
+# --- items 2, 5, 8: gRPC status codes, undecodable and oversize messages, no internals ------------
+
+import grpc  # noqa: E402
+
+from service.client import GrpcClient  # noqa: E402
+from service.convert import dict_to_segment  # noqa: E402
+from service.grpc_server import TRANSPORT_SLACK_BYTES, pb2, transport_limit  # noqa: E402
+
+GARBAGE = b"\xff\xff\xff\xff"
+
+
+def _raw_stubs(channel):
+    score = channel.unary_unary(
+        "/riskscreen.v1.RiskScorer/Score", request_serializer=None,
+        response_deserializer=pb2.ScoreResponse.FromString,
+    )
+    stream = channel.stream_stream(
+        "/riskscreen.v1.RiskScorer/ScoreStream", request_serializer=None,
+        response_deserializer=pb2.Result.FromString,
+    )
+    return score, stream
+
+
+def _segment_bytes(seg_id: str, **kw) -> bytes:
+    return dict_to_segment(pb2, make_segment(seg_id, **kw)).SerializeToString()
+
+
+def _big_segment_bytes(seg_id: str, size: int) -> bytes:
+    """A decodable Segment message of about `size` bytes (a long map polyline)."""
+    seg = make_segment(seg_id, n_agents=1)
+    n = size // 16 + 64  # 16 bytes per point (packed doubles)
+    seg["map"]["polylines"] = [{"type": "other", "points": [[float(i), 0.5] for i in range(n)]}]
+    return dict_to_segment(pb2, seg).SerializeToString()
+
+
+def test_grpc_undecodable_unary_request_is_invalid_argument(server):
+    score, _ = _raw_stubs(ch := grpc.insecure_channel(server.grpc_target))
+    with ch, pytest.raises(grpc.RpcError) as info:
+        score(GARBAGE, timeout=10)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "not a valid riskscreen.v1.ScoreRequest" in info.value.details()
+
+
+def test_grpc_stream_answers_each_bad_message_and_goes_on(server):
+    limit = server.cfg.max_payload_bytes
+    messages = [
+        _segment_bytes("ok-0"),
+        GARBAGE,
+        _segment_bytes("ok-1"),
+        _big_segment_bytes("too-big", limit + TRANSPORT_SLACK_BYTES // 2),
+        _segment_bytes("ok-2"),
+    ]
+    assert limit < len(messages[3]) < limit + TRANSPORT_SLACK_BYTES
+    _, stream = _raw_stubs(ch := grpc.insecure_channel(server.grpc_target))
+    with ch:
+        call = stream(iter(messages), timeout=30)
+        results = list(call)
+        assert call.code() == grpc.StatusCode.OK
+    assert [r.id for r in results] == ["ok-0", "", "ok-1", "too-big", "ok-2"]
+    assert [r.error.code for r in results] == ["", "INVALID_ARGUMENT", "", "RESOURCE_EXHAUSTED", ""]
+    assert "max_payload_bytes" in results[3].error.message
+
+
+def test_grpc_stream_past_the_transport_limit_ends_resource_exhausted_after_what_was_sent(server):
+    """gRPC itself ends a call whose message is over its receive limit (2x max_payload_bytes + 1
+    MiB); the results sent before stay delivered and the status says why (not UNKNOWN)."""
+    import queue
+
+    outbox: queue.Queue = queue.Queue()
+
+    def messages():
+        while (item := outbox.get()) is not None:
+            yield item
+
+    _, stream = _raw_stubs(ch := grpc.insecure_channel(server.grpc_target))
+    got = []
+    with ch:
+        call = stream(messages(), timeout=30)
+        for i in range(3):
+            outbox.put(_segment_bytes(f"owed-{i}"))
+            got.append(next(call).id)
+        outbox.put(_big_segment_bytes("far-too-big", transport_limit(server.cfg.max_payload_bytes) + 1000))
+        outbox.put(None)
+        with pytest.raises(grpc.RpcError) as info:
+            got.extend(r.id for r in call)
+    assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert got == ["owed-0", "owed-1", "owed-2"]
+
+
+def test_grpc_deadline_and_cancel_are_logged_and_counted_with_their_status(slow_server):
+    def count(code):
+        return _metric(slow_server, f'riskscreen_requests_total{{code="{code}",protocol="grpc"}}')
+
+    ok_before, dl_before, cc_before = count("OK"), count("DEADLINE_EXCEEDED"), count("CANCELLED")
+    with GrpcClient(slow_server.grpc_target) as g, pytest.raises(Exception) as info:
+        g.score(make_segment("late"), timeout_s=0.3)
+    assert "DEADLINE_EXCEEDED" in str(info.value)
+    _wait_for(lambda: count("DEADLINE_EXCEEDED") == dl_before + 1, what="the deadline counted")
+    _wait_for(lambda: slow_server.core.batcher.depth == 0, what="the late job left the queue")
+    with grpc.insecure_channel(slow_server.grpc_target) as ch:
+        score, _ = _raw_stubs(ch)
+        request = pb2.ScoreRequest(segments=[dict_to_segment(pb2, make_segment("cancelled"))])
+        future = score.future(request.SerializeToString(), timeout=30)
+        _wait_for(lambda: slow_server.core.batcher.depth >= 1, what="the call queued")
+        future.cancel()
+        _wait_for(lambda: count("CANCELLED") == cc_before + 1, what="the cancel counted")
+    assert count("OK") == ok_before
+
+
+def test_unexpected_errors_are_internal_without_internals_on_both_protocols(server, monkeypatch):
+    def boom(*args, **kwargs):
+        raise RuntimeError("/secret/path/model.onnx exploded")
+
+    monkeypatch.setattr(server.core, "parse", boom)
+    r = httpx.post(server.http_url + "/score", json=make_segment("x"), headers={"x-request-id": "rid-500"})
+    assert r.status_code == 500 and r.headers["x-request-id"] == "rid-500"
+    assert r.json()["code"] == "INTERNAL" and "rid-500" in r.json()["error"]
+    assert "secret" not in r.text and "RuntimeError" not in r.text
+    with grpc.insecure_channel(server.grpc_target) as ch:
+        score, stream = _raw_stubs(ch)
+        with pytest.raises(grpc.RpcError) as info:
+            score(pb2.ScoreRequest(segments=[dict_to_segment(pb2, make_segment("x"))]).SerializeToString())
+        assert info.value.code() == grpc.StatusCode.INTERNAL
+        assert "secret" not in info.value.details() and "RuntimeError" not in info.value.details()
+        results = list(stream(iter([_segment_bytes("s0"), _segment_bytes("s1")]), timeout=10))
+        assert [(r.id, r.error.code) for r in results] == [("s0", "INTERNAL"), ("s1", "INTERNAL")]
+        assert all("secret" not in r.error.message for r in results)
+    assert _metric(server, 'riskscreen_requests_total{code="500",protocol="http"}') >= 1
+    monkeypatch.setattr(server.core, "model_info", boom)
+    r = httpx.get(server.http_url + "/v1/model")
+    assert r.status_code == 500 and r.json()["code"] == "INTERNAL" and "secret" not in r.text
+    assert _metric(server, 'riskscreen_requests_total{code="INTERNAL",protocol="grpc"}') >= 1
+
+
+# --- item 6: draining ends open streams once the queue is answered ---------------------------------
+
+
+def test_drain_refuses_new_work_answers_owed_stream_results_then_ends_streams_unavailable(model_path):
+    import queue
+    import threading
+
+    from service.client import ScoringError
+
+    release, entered = threading.Event(), threading.Event()
+    handle = server_handle(model_path, **FAST).start()
+    try:
+        real_score = handle.core.runtime.score
+
+        def held_score(segments, top_k):
+            entered.set()
+            release.wait(30)
+            return real_score(segments, top_k)
+
+        handle.core.runtime.score = held_score
+        outbox: queue.Queue = queue.Queue()
+
+        def messages():
+            while (item := outbox.get()) is not None:
+                yield item
+
+        def collect():
+            got = []
+            try:
+                got.extend(GrpcClient(handle.grpc_target).stream(messages()))
+            except ScoringError as exc:
+                return got, exc.code
+            return got, "OK"
+
+        pool = concurrent.futures.ThreadPoolExecutor(2)
+        outbox.put(make_segment("owed"))
+        stream = pool.submit(collect)
+        assert entered.wait(20), "the stream's segment never reached the model"
+        stopper = pool.submit(handle.stop, 30)
+        _wait_for(lambda: handle.core.draining, what="draining")
+        assert httpx.get(handle.http_url + "/v2/health/ready", timeout=5).status_code == 503
+        r = httpx.post(handle.http_url + "/score", json=make_segment("late"), timeout=5)
+        assert r.status_code == 503 and r.json()["code"] == "UNAVAILABLE" and "retry-after" in r.headers
+        t0 = time.monotonic()
+        release.set()
+        streamed, code = stream.result(15)
+        stopper.result(15)
+        assert time.monotonic() - t0 < 8.0  # not the drain grace: the idle stream was ended
+        assert [r["id"] for r in streamed] == ["owed"] and "error" not in streamed[0]
+        assert code == "UNAVAILABLE"
+        outbox.put(None)
+        pool.shutdown(wait=False)
+    finally:
+        release.set()
+        handle.stop()

@@ -17,7 +17,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from service_support import REPO, ServerProcess, build_test_model, make_segment
 
-from service.client import GrpcClient, HttpClient
+from service.client import GrpcClient, HttpClient, ScoringError
 
 SMALL = [
     "--http-port",
@@ -78,9 +78,17 @@ def test_sigterm_answers_all_queued_work_then_exits(model_path):
             while (item := outbox.get()) is not None:
                 yield item
 
+        def collect():
+            got = []
+            try:
+                got.extend(GrpcClient(server.grpc_target).stream(messages()))
+            except ScoringError as exc:
+                return got, exc.code
+            return got, "OK"
+
         outbox.put(make_segment("st0"))
         outbox.put(make_segment("st1"))
-        stream = pool.submit(lambda: list(GrpcClient(server.grpc_target).stream(messages())))
+        stream = pool.submit(collect)
         queued = 1 + 2 + 3 + 2 + 2
         end = time.monotonic() + 30
         while _queue_depth(server.http_url) < queued:
@@ -95,28 +103,25 @@ def test_sigterm_answers_all_queued_work_then_exits(model_path):
         os.kill(server.proc.pid, signal.SIGTERM)
         draining = server.wait_event("draining", 20)
         assert draining["queued"] == queued
-        # not ready, health NOT_SERVING, new work refused, while the open stream keeps the server up
-        assert httpx.get(server.http_url + "/v2/health/ready", timeout=5).status_code == 503
-        r = httpx.post(server.http_url + "/score", json=make_segment("late"), timeout=5)
-        assert r.status_code == 503 and r.json()["code"] == "UNAVAILABLE" and "retry-after" in r.headers
-        assert next(watch).status == health_pb2.HealthCheckResponse.NOT_SERVING  # pushed to watchers at once
-        channel.close()  # an open watch would hold the server until the grace period ends
-        outbox.put(make_segment("st-late"))
-        outbox.put(None)
-
+        # health NOT_SERVING is pushed to watchers at once (the refusals while draining are
+        # checked in-process: tests/test_service_hardening.py, the queue drains too fast here)
+        assert next(watch).status == health_pb2.HealthCheckResponse.NOT_SERVING
         for i, job in enumerate(http_jobs):
             assert [r["id"] for r in job.result(30)] == [f"h{i}-{j}" for j in range(1 + i)]
         for i, job in enumerate(grpc_jobs):
             assert job.result(30)[0]["id"] == f"g{i}"
-        streamed = stream.result(30)
-        assert [r["id"] for r in streamed] == ["st0", "st1", "st-late"]
-        assert "error" not in streamed[0] and "error" not in streamed[1]
-        assert streamed[2]["error"]["code"] == "UNAVAILABLE"
+        # the open stream gets what it is owed, then ends UNAVAILABLE (it does not hold the exit)
+        streamed, code = stream.result(30)
+        assert [r["id"] for r in streamed] == ["st0", "st1"] and not any("error" in r for r in streamed)
+        assert code == "UNAVAILABLE"
+        outbox.put(None)
         assert server.wait_exit(30) == 0
+        channel.close()
         stopped = server.wait_event("stopped", 5)
         assert stopped["drained"] is True and stopped["segments_scored"] == queued
         requests = [e for e in server.events if e.get("event") == "request"]
-        assert all(e.get("request_id") for e in requests) and any(e["code"] == 503 for e in requests)
+        assert all(e.get("request_id") for e in requests)
+        assert any(e["method"] == "ScoreStream" and e["code"] == "UNAVAILABLE" for e in requests)
         pool.shutdown(wait=False)
     finally:
         server.kill()
@@ -145,6 +150,49 @@ def _run_without_torch(body: str, timeout_s: float = 120) -> subprocess.Complete
     return subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout_s
     )
+
+
+def test_sigterm_with_an_open_idle_stream_exits_within_seconds(model_path):
+    server = ServerProcess(["--model", str(model_path), *SMALL])  # default drain grace (20 s)
+    try:
+        server.wait_ready()
+        outbox: queue.Queue = queue.Queue()
+
+        def messages():
+            while (item := outbox.get()) is not None:
+                yield item
+
+        def collect():
+            got = []
+            try:
+                got.extend(GrpcClient(server.grpc_target).stream(messages()))
+            except ScoringError as exc:
+                return got, exc.code
+            return got, "OK"
+
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            outbox.put(make_segment("idle-0"))
+            stream = pool.submit(collect)
+            end = time.monotonic() + 30
+            while _scored(server) < 1:
+                assert time.monotonic() < end, "the stream's first message was never scored"
+                time.sleep(0.05)
+            t0 = time.monotonic()
+            os.kill(server.proc.pid, signal.SIGTERM)
+            streamed, code = stream.result(15)
+            assert server.wait_exit(15) == 0
+            assert time.monotonic() - t0 < 8.0  # far below the 20 s grace: nothing was queued
+            outbox.put(None)
+        assert [r["id"] for r in streamed] == ["idle-0"] and code == "UNAVAILABLE"
+    finally:
+        server.kill()
+
+
+def _scored(server: ServerProcess) -> float:
+    for line in httpx.get(server.http_url + "/metrics", timeout=5).text.splitlines():
+        if line.startswith("riskscreen_segments_scored_total "):
+            return float(line.split()[1])
+    return 0.0
 
 
 def test_service_imports_starts_and_scores_without_torch(model_path):
