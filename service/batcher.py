@@ -24,7 +24,13 @@ from service.metrics import Metrics
 
 
 class QueueFull(Exception):
-    """The queue cannot take the request's segments now (HTTP 503 / RESOURCE_EXHAUSTED)."""
+    """The queue cannot take the request's segments now (HTTP 503 / RESOURCE_EXHAUSTED): it is
+    full, or its estimated wait is longer than the request's deadline. `retry_after_s`: the
+    estimated time until the queue is answered (None before any measurement)."""
+
+    def __init__(self, message: str, retry_after_s: float | None = None) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 class Draining(Exception):
@@ -66,6 +72,33 @@ class BatchPolicy:
 ComputeFn = Callable[[Sequence[Segment]], list[dict[str, Any]]]
 
 
+@dataclasses.dataclass
+class WaitEstimate:
+    """Measured throughput (EWMAs over model calls) -> the time until `queued` more segments are
+    answered. Deliberately pessimistic, the larger of: queued / segments-per-second, and
+    (1 + calls needed) x seconds-per-call, plus one batching delay; used for admission."""
+
+    alpha: float = 0.25
+    segments_per_s: float | None = None
+    seconds_per_call: float | None = None
+
+    def observe(self, segments: int, seconds: float) -> None:
+        seconds = max(seconds, 1e-6)
+        rate = segments / seconds
+        if self.segments_per_s is None or self.seconds_per_call is None:
+            self.segments_per_s, self.seconds_per_call = rate, seconds
+            return
+        a = self.alpha
+        self.segments_per_s = a * rate + (1 - a) * self.segments_per_s
+        self.seconds_per_call = a * seconds + (1 - a) * self.seconds_per_call
+
+    def wait_s(self, queued: int, max_batch: int, delay_s: float) -> float | None:
+        if self.segments_per_s is None or self.seconds_per_call is None:
+            return None  # nothing measured yet: admit
+        calls = 1 + -(-queued // max_batch)  # the call in progress, then full batches
+        return max(queued / self.segments_per_s, calls * self.seconds_per_call) + delay_s
+
+
 class Batcher:
     """See module docstring. Create inside the running event loop; call `start()` once."""
 
@@ -85,6 +118,7 @@ class Batcher:
         self._computing: list[Job] = []
         self.batches_run = 0
         self.segments_computed = 0
+        self.wait_estimate = WaitEstimate()
 
     # -- producer side ---------------------------------------------------------------------
 
@@ -107,10 +141,19 @@ class Batcher:
         if self._depth + len(segments) > self.policy.max_queue_segments:
             self.metrics.rejections.labels("queue_full").inc(len(segments))
             raise QueueFull(
-                f"queue full ({self._depth} of {self.policy.max_queue_segments} segments waiting); retry"
+                f"queue full ({self._depth} of {self.policy.max_queue_segments} segments waiting); retry",
+                self.estimated_wait_s(0),
+            )
+        now = time.perf_counter()
+        wait = self.estimated_wait_s(len(segments))
+        if wait is not None and now + wait > deadline:  # refuse now rather than expire in the queue
+            self.metrics.rejections.labels("deadline_unmeetable").inc(len(segments))
+            raise QueueFull(
+                f"estimated wait {1000 * wait:.0f} ms exceeds the request's deadline "
+                f"({1000 * max(0.0, deadline - now):.0f} ms); retry later or with a longer deadline",
+                self.estimated_wait_s(0),
             )
         loop = asyncio.get_running_loop()
-        now = time.perf_counter()
         jobs = [Job(seg, n, now, deadline, loop.create_future()) for seg, n in segments]
         for job in jobs:
             self._queue.put_nowait(job)
@@ -118,6 +161,12 @@ class Batcher:
         self.metrics.queue_depth.set(self._depth)
         self._arrived.set()
         return jobs
+
+    def estimated_wait_s(self, extra: int) -> float | None:
+        """Estimated seconds until what is queued or computing, plus `extra` segments, is answered."""
+        queued = self._depth + len(self._computing) + extra
+        policy = self.policy
+        return self.wait_estimate.wait_s(queued, policy.max_batch_segments, policy.max_queue_delay_s)
 
     async def result(self, job: Job) -> dict[str, Any]:
         """Wait for the job; DeadlineExceeded when its deadline passes while it is still queued."""
@@ -257,6 +306,7 @@ class Batcher:
             self._computing = []
             self.batches_run += 1
             self.segments_computed += len(live)
+            self.wait_estimate.observe(len(live), compute_s)
             self.metrics.compute_seconds.observe(compute_s)
             self.metrics.batch_segments.observe(len(live))
             self.metrics.batch_agents.observe(sum(j.agents for j in live))

@@ -333,7 +333,9 @@ def create_app(core: ScoringCore) -> FastAPI:
             return _error(422, "INVALID_ARGUMENT", str(exc), rid, detail=exc.errors)
         except QueueFull as exc:
             request.state.error = str(exc)
-            return _error(503, "RESOURCE_EXHAUSTED", str(exc), rid, headers=retry_after)
+            wait = exc.retry_after_s
+            headers = retry_after if wait is None else {"Retry-After": str(max(1, math.ceil(wait)))}
+            return _error(503, "RESOURCE_EXHAUSTED", str(exc), rid, headers=headers)
         except Draining as exc:
             request.state.error = str(exc)
             return _error(503, "UNAVAILABLE", str(exc), rid, headers=retry_after)

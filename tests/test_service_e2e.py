@@ -325,7 +325,7 @@ def test_overload_returns_503_and_resource_exhausted_quickly_and_answers_accepte
             r = c.post("/score", json=make_segment("extra"))
         assert (
             r.status_code == 503
-            and r.headers["retry-after"] == "1"
+            and int(r.headers["retry-after"]) >= 1  # the estimated wait, whole seconds
             and r.json()["code"] == "RESOURCE_EXHAUSTED"
         )
         with GrpcClient(slow_server.grpc_target) as g, pytest.raises(ScoringError) as info:
@@ -340,6 +340,10 @@ def test_overload_returns_503_and_resource_exhausted_quickly_and_answers_accepte
 
 
 def test_deadline_passed_in_queue_gives_504_and_deadline_exceeded_without_computing(slow_server):
+    from service.batcher import WaitEstimate
+
+    # forget the measured throughput, so admission lets the late requests in (as right after start)
+    slow_server.call(setattr, slow_server.core.batcher, "wait_estimate", WaitEstimate())
     before = slow_server.core.batcher.segments_computed
     with httpx.Client(base_url=slow_server.http_url, timeout=10.0) as c:
         r = c.post("/score", json=make_segment("late"), headers={"x-request-timeout": "0.2"})

@@ -339,3 +339,44 @@ def test_drain_refuses_new_work_answers_owed_stream_results_then_ends_streams_un
     finally:
         release.set()
         handle.stop()
+
+
+# --- item 4: admission by estimated wait ------------------------------------------------------------
+
+
+def test_overload_refuses_at_once_instead_of_accepting_work_that_would_expire(model_path):
+    handle = server_handle(model_path, **FAST, max_queue_delay_ms=1.0).start()
+    try:
+        real_score = handle.core.runtime.score
+
+        def slow_score(segments, top_k):  # 0.2 s per model call, whatever its size
+            time.sleep(0.2)
+            return real_score(segments, top_k)
+
+        handle.core.runtime.score = slow_score
+        with HttpClient(handle.http_url) as c:
+            for i in range(2):  # measurements for the estimate
+                c.score(make_segment(f"warm-{i}"))
+        deadline_before = _metric(handle, 'riskscreen_rejections_total{reason="deadline"}')
+        request = pb2.ScoreRequest(segments=[dict_to_segment(pb2, make_segment("burst"))]).SerializeToString()
+        with grpc.insecure_channel(handle.grpc_target) as ch:
+            score, _ = _raw_stubs(ch)
+            futures = [score.future(request, timeout=0.9) for _ in range(40)]
+            with httpx.Client(base_url=handle.http_url, timeout=10) as c:
+                _wait_for(lambda: handle.core.batcher.depth > 0, what="a backlog")
+                r = c.post("/score", json=make_segment("tight"), headers={"x-request-timeout": "0.05"})
+            codes = []
+            for f in futures:
+                try:
+                    f.result()
+                    codes.append("OK")
+                except grpc.RpcError as exc:
+                    codes.append(exc.code().name)
+        assert r.status_code == 503 and r.json()["code"] == "RESOURCE_EXHAUSTED"
+        assert int(r.headers["retry-after"]) >= 1 and "estimated wait" in r.json()["error"]
+        assert set(codes) <= {"OK", "RESOURCE_EXHAUSTED"}, codes  # none accepted and then expired
+        assert "OK" in codes and "RESOURCE_EXHAUSTED" in codes
+        assert _metric(handle, 'riskscreen_rejections_total{reason="deadline"}') == deadline_before
+        assert _metric(handle, 'riskscreen_rejections_total{reason="deadline_unmeetable"}') >= 1
+    finally:
+        handle.stop()
