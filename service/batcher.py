@@ -15,12 +15,15 @@ import asyncio
 import collections
 import concurrent.futures
 import dataclasses
+import logging
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from model.features import Segment
 from service.metrics import Metrics
+
+log = logging.getLogger("riskscreen.service")
 
 
 class QueueFull(Exception):
@@ -300,8 +303,9 @@ class Batcher:
                 if len(results) != len(live):
                     raise RuntimeError(f"model returned {len(results)} results for {len(live)} segments")
                 error = None
-            except Exception as exc:  # noqa: BLE001 - every job must still get an answer
-                results, error = [None] * len(live), ComputeFailed(f"scoring failed: {exc}")
+            except Exception:  # noqa: BLE001 - every job must still get an answer
+                log.exception("model call failed for a batch of %d segments", len(live))
+                results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
             compute_s = time.perf_counter() - t0
             self._computing = []
             self.batches_run += 1

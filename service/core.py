@@ -180,10 +180,8 @@ class ScoringCore:
         if seg.map_id is not None:
             index = self.maps.get(seg.map_id)
             if index is None:
-                known = ", ".join(sorted(self.maps)) or "none (start the server with --maps DIR)"
-                raise InputError.one(
-                    field_prefix + "map_id", f"unknown map {seg.map_id!r}; loaded maps: {known}"
-                )
+                hint = "see GET /v1/model for the loaded maps" if self.maps else "this server loaded no maps"
+                raise InputError.one(field_prefix + "map_id", f"unknown map {seg.map_id!r} ({hint})")
             last = np.argmax(np.cumsum(valid, axis=1), axis=1)  # last observed frame per agent
             rows = np.arange(n)
             origin = scene_origin(x[rows, last], y[rows, last], valid[:, -1])
@@ -270,6 +268,7 @@ class ScoringCore:
 
     def model_info(self) -> dict[str, Any]:
         info = self.runtime.describe()
+        info.pop("path", None)  # no file system paths in answers (the start-up log has it)
         info["limits"] = self.limits.as_dict()
         info["top_k"] = self.top_k
         info["maps"] = sorted(self.maps)

@@ -150,7 +150,7 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         except _ANSWERABLE as exc:
             status, message = _STATUS[type(exc)], str(exc)
             if isinstance(exc, InputError):
-                self.core.metrics.rejections.labels("invalid").inc()
+                self.core.metrics.rejected_requests.labels("invalid").inc()
         except asyncio.CancelledError:
             status = _cancel_status(context)
             message = "deadline passed" if status is grpc.StatusCode.DEADLINE_EXCEEDED else "client cancelled"
@@ -187,8 +187,9 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         except _ANSWERABLE as exc:
             field = exc.field if isinstance(exc, InputError) else ""
             if isinstance(exc, InputError):
-                self.core.metrics.rejections.labels("invalid").inc()
+                self.core.metrics.rejected_requests.labels("invalid").inc()
             if isinstance(exc, MessageTooLarge):
+                self.core.metrics.rejected_requests.labels("payload_too_large").inc()
                 segment_id = _leading_id(raw)
             return error_result(pb2, segment_id, _STATUS[type(exc)].name, str(exc), field)
         except Exception:  # noqa: BLE001 - one bad message must not end the stream

@@ -321,15 +321,15 @@ def create_app(core: ScoringCore) -> FastAPI:
             return Response(status_code=CLIENT_CLOSED)  # nobody reads it; logged and counted as 499
         except WrongContentType as exc:
             request.state.error = str(exc)
-            core.metrics.rejections.labels("unsupported_media_type").inc()
+            core.metrics.rejected_requests.labels("unsupported_media_type").inc()
             return _error(415, "UNSUPPORTED_MEDIA_TYPE", str(exc), rid)
         except PayloadTooLarge as exc:
             request.state.error = str(exc)
-            core.metrics.rejections.labels("payload_too_large").inc()
+            core.metrics.rejected_requests.labels("payload_too_large").inc()
             return _error(413, "PAYLOAD_TOO_LARGE", str(exc), rid)
         except InputError as exc:
             request.state.error = str(exc)
-            core.metrics.rejections.labels("invalid").inc()
+            core.metrics.rejected_requests.labels("invalid").inc()
             return _error(422, "INVALID_ARGUMENT", str(exc), rid, detail=exc.errors)
         except QueueFull as exc:
             request.state.error = str(exc)

@@ -36,20 +36,20 @@ class Metrics:
         r = self.registry
         self.request_seconds = Histogram(
             "riskscreen_request_duration_seconds",
-            "Time from request arrival to answer",
+            "Seconds from request arrival to answer (a ScoreStream: the whole stream)",
             ["protocol"],
             buckets=LATENCY_BUCKETS_S,
             registry=r,
         )
         self.queue_seconds = Histogram(
             "riskscreen_queue_duration_seconds",
-            "Time a segment waited in the batcher's queue",
+            "Seconds a segment waited in the batcher's queue",
             buckets=LATENCY_BUCKETS_S,
             registry=r,
         )
         self.compute_seconds = Histogram(
             "riskscreen_compute_duration_seconds",
-            "Time of one batch: features, onnxruntime, decoding",
+            "Seconds of one model call: features, onnxruntime, decoding",
             buckets=LATENCY_BUCKETS_S,
             registry=r,
         )
@@ -67,20 +67,29 @@ class Metrics:
         )
         self.requests = Counter(
             "riskscreen_requests",
-            "Requests answered, by protocol and status code",
+            "Requests answered, by protocol and status code (unit: requests; each ScoreStream "
+            "message counts as one request)",
             ["protocol", "code"],
             registry=r,
         )
-        self.rejections = Counter(
-            "riskscreen_rejections",
-            "Segments or requests refused, by reason",
+        self.rejections = Counter(  # segments: queue_full, deadline_unmeetable, deadline, draining, not_ready
+            "riskscreen_rejected_segments",
+            "Segments refused or not computed, by reason (unit: segments)",
             ["reason"],
             registry=r,
         )
-        self.queue_depth = Gauge("riskscreen_queue_depth", "Segments waiting in the queue", registry=r)
+        self.rejected_requests = Counter(  # requests: invalid, payload_too_large, unsupported_media_type
+            "riskscreen_rejected_requests",
+            "Requests refused before queueing, by reason (unit: requests; a ScoreStream message is one)",
+            ["reason"],
+            registry=r,
+        )
+        self.queue_depth = Gauge(
+            "riskscreen_queue_depth", "Segments waiting in the queue (unit: segments)", registry=r
+        )
         self.ready = Gauge("riskscreen_ready", "1 when the server accepts work", registry=r)
         self.segments_scored = Counter(
-            "riskscreen_segments_scored", "Segments run through the model", registry=r
+            "riskscreen_segments_scored", "Segments run through the model (unit: segments)", registry=r
         )
         self.streams = Counter(
             "riskscreen_streams",

@@ -237,7 +237,7 @@ def test_model_info_health_and_metrics(http, server, model_path):
         "riskscreen_batch_segments_bucket",
         "riskscreen_batch_agents_bucket",
         'riskscreen_requests_total{code="200",protocol="http"}',
-        'riskscreen_rejections_total{reason="invalid"}',
+        'riskscreen_rejected_requests_total{reason="invalid"}',
         "riskscreen_queue_depth",
         "riskscreen_ready 1.0",
     ):
@@ -302,7 +302,8 @@ def test_map_id_uses_maps_loaded_at_start(model_path, tmp_path):
         seg["map_id"] = "nowhere"
         with pytest.raises(ScoringError) as info:
             c.score(seg)
-        assert info.value.http_status == 422 and "tiny_map" in info.value.message
+        assert info.value.http_status == 422 and "unknown map 'nowhere'" in info.value.message
+        assert "tiny_map" not in info.value.message  # loaded maps are listed by /v1/model only
 
 
 # --- overload and deadlines -------------------------------------------------------------------------
@@ -336,7 +337,7 @@ def test_overload_returns_503_and_resource_exhausted_quickly_and_answers_accepte
         assert streamed[0]["error"]["code"] == "RESOURCE_EXHAUSTED"
         assert [r["id"] for r in accepted.result(30)] == ["q0", "q1", "q2", "q3"]
     metrics = HttpClient(slow_server.http_url).get("/metrics").text
-    assert 'riskscreen_rejections_total{reason="queue_full"} 3.0' in metrics
+    assert 'riskscreen_rejected_segments_total{reason="queue_full"} 3.0' in metrics
 
 
 def test_deadline_passed_in_queue_gives_504_and_deadline_exceeded_without_computing(slow_server):

@@ -243,6 +243,10 @@ def test_grpc_deadline_and_cancel_are_logged_and_counted_with_their_status(slow_
     def count(code):
         return _metric(slow_server, f'riskscreen_requests_total{{code="{code}",protocol="grpc"}}')
 
+    from service.batcher import WaitEstimate
+
+    # no measured throughput, so admission lets the late call in and its deadline passes queued
+    slow_server.call(setattr, slow_server.core.batcher, "wait_estimate", WaitEstimate())
     ok_before, dl_before, cc_before = count("OK"), count("DEADLINE_EXCEEDED"), count("CANCELLED")
     with GrpcClient(slow_server.grpc_target) as g, pytest.raises(Exception) as info:
         g.score(make_segment("late"), timeout_s=0.3)
@@ -357,7 +361,7 @@ def test_overload_refuses_at_once_instead_of_accepting_work_that_would_expire(mo
         with HttpClient(handle.http_url) as c:
             for i in range(2):  # measurements for the estimate
                 c.score(make_segment(f"warm-{i}"))
-        deadline_before = _metric(handle, 'riskscreen_rejections_total{reason="deadline"}')
+        deadline_before = _metric(handle, 'riskscreen_rejected_segments_total{reason="deadline"}')
         request = pb2.ScoreRequest(segments=[dict_to_segment(pb2, make_segment("burst"))]).SerializeToString()
         with grpc.insecure_channel(handle.grpc_target) as ch:
             score, _ = _raw_stubs(ch)
@@ -376,7 +380,20 @@ def test_overload_refuses_at_once_instead_of_accepting_work_that_would_expire(mo
         assert int(r.headers["retry-after"]) >= 1 and "estimated wait" in r.json()["error"]
         assert set(codes) <= {"OK", "RESOURCE_EXHAUSTED"}, codes  # none accepted and then expired
         assert "OK" in codes and "RESOURCE_EXHAUSTED" in codes
-        assert _metric(handle, 'riskscreen_rejections_total{reason="deadline"}') == deadline_before
-        assert _metric(handle, 'riskscreen_rejections_total{reason="deadline_unmeetable"}') >= 1
+        assert _metric(handle, 'riskscreen_rejected_segments_total{reason="deadline"}') == deadline_before
+        assert _metric(handle, 'riskscreen_rejected_segments_total{reason="deadline_unmeetable"}') >= 1
     finally:
         handle.stop()
+
+
+# --- item 8: no paths or internals in answers --------------------------------------------------------
+
+
+def test_model_info_and_errors_carry_no_paths_or_internals(server, model_path):
+    info = httpx.get(server.http_url + "/v1/model").json()
+    text = json.dumps(info)
+    assert "path" not in info and str(model_path.parent) not in text and "/tmp" not in text
+    seg = make_segment("m", with_map=False, map_id="atlantis")
+    r = httpx.post(server.http_url + "/score", json=seg)
+    assert r.status_code == 422 and "unknown map 'atlantis'" in r.json()["error"]
+    assert "loaded maps:" not in r.text

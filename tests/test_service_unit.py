@@ -11,7 +11,7 @@ from service_support import build_test_model, make_segment
 
 from model.features import FeatureConfig, Polyline, Segment, build_features, decode_outputs
 from risk_labels.config import ConfigError
-from service.batcher import Batcher, BatchPolicy, DeadlineExceeded, Draining, QueueFull
+from service.batcher import Batcher, BatchPolicy, ComputeFailed, DeadlineExceeded, Draining, QueueFull
 from service.config import BUNDLED_MODEL_PATH, env_var, knob_names, load_service_config
 from service.metrics import Metrics
 from service.runtime import ModelRuntime, bucket_sizes, pad_batch, pick_bucket
@@ -380,7 +380,8 @@ def test_batcher_compute_failure_answers_every_job():
         return outcomes
 
     outcomes = _run(main())
-    assert all("boom" in str(o) for o in outcomes)
+    assert all(isinstance(o, ComputeFailed) and "scoring failed" in str(o) for o in outcomes)
+    assert not any("boom" in str(o) for o in outcomes)  # internals go to the log, not the answer
 
 
 def test_batcher_drain_timeout_answers_leftovers_unavailable():
