@@ -71,7 +71,9 @@ class ServiceConfig:
     drain_grace_s: float = _knob(
         20.0, "s after SIGTERM to answer queued work before exiting anyway (idle streams end at once)"
     )
-    retry_after_s: int = _knob(1, "Retry-After seconds sent with 503 responses")
+    retry_after_s: int = _knob(
+        1, "Retry-After seconds of 503 answers that have no measured wait (draining, before the first batch)"
+    )
     log_level: str = _knob("info", "log level (debug, info, warning, error)")
     sink: str = _knob("", "database URL every scored segment is written to (sqlite:///PATH or "
                       "postgresql+psycopg://USER@HOST/DB); empty = no sink")
@@ -170,3 +172,24 @@ def load_service_config(
             raise ConfigError(f"unknown service setting {name!r}")
         merged[name] = parse_knob(name, value) if isinstance(value, str) else value
     return load_config(ServiceConfig, toml_path, merged)
+
+
+def _default_text(name: str) -> str:
+    field = {f.name: f for f in dataclasses.fields(ServiceConfig)}[name]
+    value = field.default_factory() if field.default is dataclasses.MISSING else field.default  # type: ignore[misc]
+    if isinstance(value, tuple | list):
+        return ",".join(str(v) for v in value)
+    text = str(value)
+    root = str(REPO_ROOT) + os.sep
+    return text[len(root) :] if text.startswith(root) else text
+
+
+def settings_table() -> str:
+    """The settings table of docs/SERVICE.md, from the knobs themselves (a test keeps them equal).
+
+    Print it with `python -c "from service.config import settings_table; print(settings_table())"`."""
+    rows = ["| option | env var | default | meaning |", "|---|---|---|---|"]
+    for name in knob_names():
+        flag = "--" + name.replace("_", "-")
+        rows.append(f"| `{flag}` | `{env_var(name)}` | `{_default_text(name)}` | {knob_help(name)} |")
+    return "\n".join(rows)

@@ -397,3 +397,17 @@ def test_model_info_and_errors_carry_no_paths_or_internals(server, model_path):
     r = httpx.post(server.http_url + "/score", json=seg)
     assert r.status_code == 422 and "unknown map 'atlantis'" in r.json()["error"]
     assert "loaded maps:" not in r.text
+
+
+# --- item 13: the documented settings are the code's -------------------------------------------------
+
+
+def test_settings_table_in_docs_matches_the_config_defaults():
+    from service_support import REPO
+
+    from service.config import settings_table
+
+    doc = (REPO / "docs" / "SERVICE.md").read_text()
+    table = settings_table()
+    assert "`--batch-buckets` | `RISKSCREEN_BATCH_BUCKETS` | `1,2,4,8,16,32` |" in table
+    assert table in doc, "docs/SERVICE.md settings table is stale: paste service.config.settings_table()"
