@@ -8,6 +8,7 @@ clear error per bad field.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import json
 import logging
 import math
@@ -33,6 +34,8 @@ MAX_JSON_DEPTH = 64
 """Deepest nesting of arrays/objects a /score body may have (a segment needs 7); checked on the
 bytes before parsing, so a deeply nested body never reaches a recursive parser."""
 DISCONNECT_POLL_S = 0.05
+OFF_LOOP_BODY_BYTES = 64 * 1024
+"""/score bodies larger than this are parsed and validated in a worker thread, not on the loop."""
 CLIENT_CLOSED = 499  # nginx's "client closed request": logged and counted, never sent
 
 log = logging.getLogger("riskscreen.service")
@@ -225,6 +228,8 @@ def create_app(core: ScoringCore) -> FastAPI:
     )
     schemas = core.schemas
     metrics = core.metrics
+    # parsing large bodies: its own threads (not the model's, not asyncio's default executor)
+    decode_pool = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="riskscreen-decode")
     retry_after = {"Retry-After": str(core.cfg.retry_after_s)}
 
     @app.middleware("http")
@@ -256,6 +261,16 @@ def create_app(core: ScoringCore) -> FastAPI:
                 error=getattr(request.state, "error", None),
             )
         return response
+
+    def decode(body: bytes) -> tuple[Any, list[Any]]:
+        """Body bytes -> (JSON payload, prepared segments); InputError when anything is wrong."""
+        try:
+            payload = _load_json(body)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise InputError.one("body", f"not valid JSON: {exc}", "json_invalid") from None
+        parsed = core.parse(payload)
+        prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
+        return payload, [core.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
 
     @app.post(
         "/score",
@@ -302,14 +317,12 @@ def create_app(core: ScoringCore) -> FastAPI:
         try:
             _check_content_type(request)
             body = await _read_body(request, core.cfg.max_payload_bytes)
-            try:
-                payload = _load_json(body)
-            except (ValueError, UnicodeDecodeError) as exc:
-                raise InputError.one("body", f"not valid JSON: {exc}", "json_invalid") from None
             timeout = _timeout_s(request)
-            parsed = core.parse(payload)
-            prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
-            prepared = [core.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
+            if len(body) <= OFF_LOOP_BODY_BYTES:
+                payload, prepared = decode(body)
+            else:  # a large body is parsed beside the event loop: health probes do not wait for it
+                loop = asyncio.get_running_loop()
+                payload, prepared = await loop.run_in_executor(decode_pool, decode, body)
             request.state.segments = len(prepared)
             if await client_disconnected(request):
                 raise ClientGone("the client disconnected before its segments were queued")

@@ -411,3 +411,34 @@ def test_settings_table_in_docs_matches_the_config_defaults():
     table = settings_table()
     assert "`--batch-buckets` | `RISKSCREEN_BATCH_BUCKETS` | `1,2,4,8,16,32` |" in table
     assert table in doc, "docs/SERVICE.md settings table is stale: paste service.config.settings_table()"
+
+
+# --- item 7: health does not wait behind scoring -----------------------------------------------------
+
+
+def test_health_answers_while_a_large_body_is_being_validated(server, monkeypatch):
+    import threading
+
+    from service.http_app import OFF_LOOP_BODY_BYTES
+
+    real_parse, entered = server.core.parse, threading.Event()
+
+    def slow_parse(payload, *args, **kwargs):  # validation that takes a while, holding its thread
+        entered.set()
+        time.sleep(3.0)
+        return real_parse(payload, *args, **kwargs)
+
+    monkeypatch.setattr(server.core, "parse", slow_parse)
+    big = make_segment("big", n_agents=1)
+    big["map"]["polylines"] = [{"type": "other", "points": [[float(i), 1.0] for i in range(200)]}] * 40
+    body = json.dumps(big).encode()
+    assert len(body) > OFF_LOOP_BODY_BYTES
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        scoring = pool.submit(
+            httpx.post, server.http_url + "/score", content=body,
+            headers={"content-type": "application/json"}, timeout=30,
+        )
+        assert entered.wait(10)
+        for path in ("/v2/health/ready", "/v2/health/live"):
+            assert httpx.get(server.http_url + path, timeout=1.5).status_code == 200  # not after 3 s
+        assert scoring.result(30).status_code == 200
