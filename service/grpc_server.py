@@ -14,7 +14,7 @@ from typing import Any
 import grpc
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
+from grpc_reflection.v1alpha import reflection, reflection_pb2, reflection_pb2_grpc
 
 from service import grpc_stubs
 from service.convert import error_result, scored_to_result, segment_to_dict
@@ -26,6 +26,7 @@ log = logging.getLogger("riskscreen.service")
 
 SERVICE_NAME = pb2.DESCRIPTOR.services_by_name["RiskScorer"].full_name
 REQUEST_ID_KEY = "x-request-id"
+REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
 
 _STATUS = {
     InputError: grpc.StatusCode.INVALID_ARGUMENT,
@@ -304,14 +305,32 @@ def create_grpc_server(core: ScoringCore, host: str, port: int) -> tuple[grpc.ai
     server.riskscreen_scorer = scorer  # for the drain: service.server._drain calls end_streams()
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection(
-        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
-        server,
-    )
+    _add_reflection(server)
     bound = server.add_insecure_port(f"{host}:{port}")
     if bound == 0:
         raise OSError(f"cannot bind the gRPC port {host}:{port}")
     return server, bound, health_servicer
+
+
+def _add_reflection(server: grpc.aio.Server) -> None:
+    """Server reflection as v1alpha (grpcio-reflection) and v1: grpcio-reflection ships only
+    v1alpha, whose messages are wire-identical to v1's, so the same servicer answers both."""
+    names = (
+        SERVICE_NAME,
+        health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+        REFLECTION_V1,
+        reflection.SERVICE_NAME,
+    )
+    servicer = reflection.aio.ReflectionServicer(names)
+    reflection_pb2_grpc.add_ServerReflectionServicer_to_server(servicer, server)
+    v1 = grpc.stream_stream_rpc_method_handler(
+        servicer.ServerReflectionInfo,
+        request_deserializer=reflection_pb2.ServerReflectionRequest.FromString,
+        response_serializer=reflection_pb2.ServerReflectionResponse.SerializeToString,
+    )
+    server.add_generic_rpc_handlers(
+        (grpc.method_handlers_generic_handler(REFLECTION_V1, {"ServerReflectionInfo": v1}),)
+    )
 
 
 async def set_serving(health_servicer: Any, serving: bool) -> None:

@@ -20,8 +20,10 @@ from typing import Any
 import numpy as np
 import orjson
 from fastapi import FastAPI, Request
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
 from starlette.requests import ClientDisconnect
 
 from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, QueueFull, ScoringCore
@@ -39,6 +41,38 @@ OFF_LOOP_BODY_BYTES = 64 * 1024
 CLIENT_CLOSED = 499  # nginx's "client closed request": logged and counted, never sent
 
 log = logging.getLogger("riskscreen.service")
+
+
+def _swagger_assets() -> str | None:
+    try:
+        import swagger_ui_bundle
+    except ImportError:
+        return None
+    return str(swagger_ui_bundle.swagger_ui_path)
+
+
+def _server_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("riskscreen")
+    except PackageNotFoundError:
+        return "0"
+
+
+SWAGGER_ASSETS = _swagger_assets()
+SERVER_VERSION = _server_version()
+_OIP_TYPES = {"float": "FP32", "double": "FP64", "bool": "BOOL", "int64": "INT64", "int32": "INT32"}
+
+
+def _tensor_metadata(t: Any) -> dict[str, Any]:
+    """An onnxruntime NodeArg -> Open Inference Protocol tensor metadata (-1 = variable size)."""
+    kind = t.type.removeprefix("tensor(").removesuffix(")")
+    return {
+        "name": t.name,
+        "datatype": _OIP_TYPES.get(kind, kind.upper()),
+        "shape": [d if isinstance(d, int) else -1 for d in t.shape],
+    }
 
 
 class PayloadTooLarge(Exception):
@@ -225,6 +259,8 @@ def create_app(core: ScoringCore) -> FastAPI:
         title="riskscreen scoring service",
         version=core.runtime.version,
         description="Scores driving segments: per-agent future risk, scenario score, top-K futures.",
+        docs_url=None,  # served below from the installed swagger-ui-bundle: works offline
+        redoc_url=None,
     )
     schemas = core.schemas
     metrics = core.metrics
@@ -387,6 +423,64 @@ def create_app(core: ScoringCore) -> FastAPI:
     @app.get("/v1/model", summary="The served model: name, version, sha256, provider, input limits")
     async def model() -> dict[str, Any]:
         return core.model_info()
+
+    # -- Open Inference Protocol (v2) metadata and readiness ---------------------------------
+    runtime = core.runtime
+
+    def _unknown_model(name: str) -> JSONResponse:
+        return JSONResponse(
+            {"error": f"unknown model {name!r}; this server serves {runtime.name!r}", "code": "NOT_FOUND"},
+            status_code=404,
+        )
+
+    @app.get("/v2", summary="Server metadata (Open Inference Protocol)")
+    async def server_metadata() -> dict[str, Any]:
+        return {"name": "riskscreen", "version": SERVER_VERSION, "extensions": []}
+
+    @app.get("/v2/models/{name}", summary="Model metadata (Open Inference Protocol): its tensors")
+    async def model_metadata(name: str) -> Response:
+        if name != runtime.name:
+            return _unknown_model(name)
+        return JSONResponse(
+            {
+                "name": runtime.name,
+                "versions": [runtime.version],
+                "platform": "onnxruntime_onnx",
+                "inputs": [_tensor_metadata(t) for t in runtime.session.get_inputs()],
+                "outputs": [_tensor_metadata(t) for t in runtime.session.get_outputs()],
+            }
+        )
+
+    @app.get(
+        "/v2/models/{name}/ready",
+        summary="Model readiness (Open Inference Protocol)",
+        responses={503: {"description": "not ready"}, 404: {"description": "unknown model"}},
+    )
+    async def model_ready(name: str) -> Response:
+        if name != runtime.name:
+            return _unknown_model(name)
+        ok = core.ready and not core.draining
+        return JSONResponse({"name": name, "ready": ok}, status_code=200 if ok else 503)
+
+    # -- /docs without a CDN ----------------------------------------------------------------------
+    if SWAGGER_ASSETS is not None:
+        app.mount("/docs/assets", StaticFiles(directory=SWAGGER_ASSETS), name="swagger-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        if SWAGGER_ASSETS is None:  # swagger-ui-bundle missing: a plain page, still no CDN
+            return HTMLResponse(
+                f"<html><head><title>{app.title}</title></head><body><h1>{app.title}</h1>"
+                '<p>Swagger UI is not installed (pip install swagger-ui-bundle); the schema is at '
+                '<a href="/openapi.json">/openapi.json</a>.</p></body></html>'
+            )
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json",
+            title=f"{app.title} - docs",
+            swagger_js_url="/docs/assets/swagger-ui-bundle.js",
+            swagger_css_url="/docs/assets/swagger-ui.css",
+            swagger_favicon_url="/docs/assets/favicon-32x32.png",
+        )
 
     def openapi() -> dict[str, Any]:
         """FastAPI's schema plus the Segment models, which the hand-read /score body refers to."""

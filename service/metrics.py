@@ -88,6 +88,12 @@ class Metrics:
             "riskscreen_queue_depth", "Segments waiting in the queue (unit: segments)", registry=r
         )
         self.ready = Gauge("riskscreen_ready", "1 when the server accepts work", registry=r)
+        self.model_info = Gauge(
+            "riskscreen_model_info",
+            "The served model (always 1; its identity is in the labels)",
+            ["name", "version", "sha256", "provider"],
+            registry=r,
+        )
         self.segments_scored = Counter(
             "riskscreen_segments_scored", "Segments run through the model (unit: segments)", registry=r
         )

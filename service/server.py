@@ -83,6 +83,7 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
         max_agents=cfg.max_agents_per_segment,
     )
     maps = load_maps(cfg.maps)
+    metrics.model_info.labels(runtime.name, runtime.version, runtime.sha256, runtime.provider).set(1)
     core = ScoringCore(cfg, runtime, metrics, maps)
     from service.sink import open_sink
 

@@ -442,3 +442,58 @@ def test_health_answers_while_a_large_body_is_being_validated(server, monkeypatc
         for path in ("/v2/health/ready", "/v2/health/live"):
             assert httpx.get(server.http_url + path, timeout=1.5).status_code == 200  # not after 3 s
         assert scoring.result(30).status_code == 200
+
+
+# --- item 12: conventions (Open Inference Protocol, reflection v1, model info, offline docs) ------
+
+
+def test_open_inference_protocol_endpoints(server):
+    get = lambda path: httpx.get(server.http_url + path, timeout=10)  # noqa: E731
+    meta = get("/v2").json()
+    assert meta["name"] == "riskscreen" and "version" in meta and meta["extensions"] == []
+    model = get("/v2/models/test-model").json()
+    assert model["name"] == "test-model" and model["versions"] == ["test-1"]
+    inputs = {t["name"]: t for t in model["inputs"]}
+    assert inputs["agent_hist"]["datatype"] == "FP32" and inputs["agent_hist"]["shape"][0] == -1
+    assert inputs["agent_mask"]["datatype"] == "BOOL"
+    assert {t["name"] for t in model["outputs"]} == {"traj", "risk", "mode_logits"}
+    r = get("/v2/models/test-model/ready")
+    assert r.status_code == 200 and r.json() == {"name": "test-model", "ready": True}
+    for path in ("/v2/models/other", "/v2/models/other/ready"):
+        assert get(path).status_code == 404 and get(path).json()["code"] == "NOT_FOUND"
+
+
+def test_model_info_metric(server):
+    text = httpx.get(server.http_url + "/metrics").text
+    line = next(x for x in text.splitlines() if x.startswith("riskscreen_model_info{"))
+    assert 'name="test-model"' in line and 'version="test-1"' in line and line.endswith(" 1.0")
+    assert 'provider="CPUExecutionProvider"' in line and 'sha256="' in line
+
+
+def test_docs_work_offline(server):
+    r = httpx.get(server.http_url + "/docs")
+    assert r.status_code == 200 and "swagger" in r.text.lower()
+    assert "cdn" not in r.text and "https://" not in r.text.replace("https://fastapi", "")  # no CDN
+    for asset in ("swagger-ui-bundle.js", "swagger-ui.css"):
+        assert httpx.get(f"{server.http_url}/docs/assets/{asset}").status_code == 200
+
+
+@pytest.mark.parametrize("version", ["v1", "v1alpha"])
+def test_grpc_reflection_v1_and_v1alpha(server, version):
+    from grpc_reflection.v1alpha import reflection_pb2
+
+    with grpc.insecure_channel(server.grpc_target) as ch:
+        info = ch.stream_stream(
+            f"/grpc.reflection.{version}.ServerReflection/ServerReflectionInfo",
+            request_serializer=reflection_pb2.ServerReflectionRequest.SerializeToString,
+            response_deserializer=reflection_pb2.ServerReflectionResponse.FromString,
+        )
+        requests = [
+            reflection_pb2.ServerReflectionRequest(list_services=""),
+            reflection_pb2.ServerReflectionRequest(file_containing_symbol="riskscreen.v1.RiskScorer"),
+        ]
+        listed, described = list(info(iter(requests), timeout=10))
+    names = {s.name for s in listed.list_services_response.service}
+    want = {"riskscreen.v1.RiskScorer", "grpc.health.v1.Health", "grpc.reflection.v1.ServerReflection"}
+    assert want <= names
+    assert described.file_descriptor_response.file_descriptor_proto
