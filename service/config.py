@@ -80,6 +80,16 @@ class ServiceConfig:
     sink_spool: str = _knob("", "folder where the sink keeps results while its database is down "
                             "(default: <tmp>/riskscreen-spool)")
     sink_queue_segments: int = _knob(10000, "results the sink buffers in memory; more are dropped (counted)")
+    api_keys_file: str = _knob(
+        "", "file of accepted API keys, one per line (# comments); with it or api_keys set, every "
+        "request but health needs one (x-api-key or Authorization: Bearer)"
+    )
+    api_keys: str = _knob("", "accepted API keys, comma-separated (prefer api_keys_file); empty = none")
+    tls_cert: str = _knob("", "PEM certificate (chain) for TLS on both ports; empty = plain text")
+    tls_key: str = _knob("", "PEM private key of tls_cert")
+    tls_client_ca: str = _knob(
+        "", "PEM CA bundle: with it, clients must present a certificate it signed (mutual TLS, both ports)"
+    )
 
     def __post_init__(self) -> None:
         positive = (
@@ -108,6 +118,13 @@ class ServiceConfig:
                 raise ConfigError(f"{name} must hold positive sizes, got {getattr(self, name)}")
         if not self.providers:
             raise ConfigError("providers must name at least one onnxruntime execution provider")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ConfigError("tls_cert and tls_key must be given together")
+        if self.tls_client_ca and not self.tls_cert:
+            raise ConfigError("tls_client_ca (mutual TLS) needs tls_cert and tls_key")
+        for name in ("tls_cert", "tls_key", "tls_client_ca", "api_keys_file"):
+            if getattr(self, name) and not os.path.isfile(getattr(self, name)):
+                raise ConfigError(f"{name}: no such file {getattr(self, name)!r}")
         if self.sink:
             from service.sink import check_url  # sqlalchemy only when a sink is configured
 

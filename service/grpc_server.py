@@ -20,6 +20,7 @@ from service import grpc_stubs
 from service.convert import error_result, scored_to_result, segment_to_dict
 from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, QueueFull, ScoringCore
 from service.logs import log_request
+from service.security import ApiKeyInterceptor, grpc_credentials, load_api_keys
 
 pb2, pb2_grpc = grpc_stubs.load()
 log = logging.getLogger("riskscreen.service")
@@ -297,7 +298,9 @@ def create_grpc_server(core: ScoringCore, host: str, port: int) -> tuple[grpc.ai
         ("grpc.max_send_message_length", max(core.cfg.max_payload_bytes, 64 * 1024 * 1024)),
         ("grpc.so_reuseport", 0),
     ]
-    server = grpc.aio.server(options=options)
+    digests = load_api_keys(core.cfg)
+    interceptors = [ApiKeyInterceptor(digests, core.metrics)] if digests else None
+    server = grpc.aio.server(options=options, interceptors=interceptors)
     scorer = RiskScorer(core)
     handlers = _method_handlers(scorer)
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
@@ -306,7 +309,11 @@ def create_grpc_server(core: ScoringCore, host: str, port: int) -> tuple[grpc.ai
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     _add_reflection(server)
-    bound = server.add_insecure_port(f"{host}:{port}")
+    credentials = grpc_credentials(core.cfg)
+    if credentials is None:
+        bound = server.add_insecure_port(f"{host}:{port}")
+    else:
+        bound = server.add_secure_port(f"{host}:{port}", credentials)
     if bound == 0:
         raise OSError(f"cannot bind the gRPC port {host}:{port}")
     return server, bound, health_servicer

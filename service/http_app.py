@@ -28,6 +28,7 @@ from starlette.requests import ClientDisconnect
 
 from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, QueueFull, ScoringCore
 from service.logs import log_request
+from service.security import API_KEY_HEADER, HTTP_EXEMPT, key_ok, load_api_keys
 
 REQUEST_ID_HEADER = "x-request-id"
 TIMEOUT_HEADER = "x-request-timeout"
@@ -268,15 +269,32 @@ def create_app(core: ScoringCore) -> FastAPI:
     decode_pool = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="riskscreen-decode")
     retry_after = {"Retry-After": str(core.cfg.retry_after_s)}
 
+    api_keys = load_api_keys(core.cfg)
+
     @app.middleware("http")
     async def request_context(request: Request, call_next):
-        """Request id (from x-request-id or new), one JSON log line, request metrics."""
+        """Request id (from x-request-id or new), API key check, one JSON log line, request metrics."""
         rid = request.headers.get(REQUEST_ID_HEADER) or uuid.uuid4().hex
         request.state.request_id = rid
         request.state.segments = 0
         t0 = time.perf_counter()
         try:
-            response = await call_next(request)
+            headers = request.headers
+            if (
+                api_keys
+                and request.url.path not in HTTP_EXEMPT
+                and not key_ok(api_keys, headers.get(API_KEY_HEADER), headers.get("authorization"))
+            ):
+                request.state.error = "missing or unknown API key"
+                response = _error(
+                    401,
+                    "UNAUTHENTICATED",
+                    f"missing or unknown API key (send it as {API_KEY_HEADER} or Authorization: Bearer)",
+                    rid,
+                    headers={"WWW-Authenticate": "Bearer"},
+                )
+            else:
+                response = await call_next(request)
         except Exception as exc:  # noqa: BLE001 - answered, logged and counted like any other error
             log.exception("unhandled error in %s %s (request_id %s)", request.method, request.url.path, rid)
             request.state.error = f"internal error ({type(exc).__name__})"

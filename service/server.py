@@ -24,6 +24,7 @@ import uvicorn
 from service.config import ServiceConfig
 from service.logs import configure_logging, log_event
 from service.metrics import Metrics
+from service.security import uvicorn_tls
 
 STOP_POLL_S = 0.02
 FINAL_SEND_GRACE_S = 2.0
@@ -100,6 +101,7 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
         lifespan="off",
         timeout_graceful_shutdown=max(1, int(cfg.drain_grace_s)),
         log_level="warning",
+        **uvicorn_tls(cfg),
     )
     http = _Uvicorn(ucfg)
     grpc_server, grpc_port, health_servicer = create_grpc_server(core, cfg.host, cfg.grpc_port)
@@ -114,7 +116,16 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
             loop.add_signal_handler(sig, stop.set)
     while not http.started and not http_task.done():
         await asyncio.sleep(STOP_POLL_S)
-    log_event("listening", host=cfg.host, http_port=http_port, grpc_port=grpc_port, **runtime.describe())
+    log_event(
+        "listening",
+        host=cfg.host,
+        http_port=http_port,
+        grpc_port=grpc_port,
+        tls=bool(cfg.tls_cert),
+        mutual_tls=bool(cfg.tls_client_ca),
+        api_keys=bool(cfg.api_keys or cfg.api_keys_file),
+        **runtime.describe(),
+    )
     if on_started is not None:
         on_started(running)
 

@@ -497,3 +497,136 @@ def test_grpc_reflection_v1_and_v1alpha(server, version):
     want = {"riskscreen.v1.RiskScorer", "grpc.health.v1.Health", "grpc.reflection.v1.ServerReflection"}
     assert want <= names
     assert described.file_descriptor_response.file_descriptor_proto
+
+
+# --- item 11: API keys, TLS, mutual TLS ----------------------------------------------------------------
+
+
+def test_api_keys_guard_both_protocols_but_not_health(model_path, tmp_path):
+    keys = tmp_path / "keys.txt"
+    keys.write_text("# service keys\nkey-from-file\n\n")
+    with server_handle(model_path, **FAST, api_keys_file=str(keys), api_keys="key-from-env") as h:
+        url = h.http_url
+        seg = make_segment("auth")
+        r = httpx.post(url + "/score", json=seg)
+        assert r.status_code == 401 and r.json()["code"] == "UNAUTHENTICATED" and r.headers["x-request-id"]
+        assert httpx.post(url + "/score", json=seg, headers={"x-api-key": "wrong"}).status_code == 401
+        assert httpx.get(url + "/v1/model").status_code == 401
+        assert httpx.post(url + "/score", json=seg, headers={"x-api-key": "key-from-file"}).status_code == 200
+        auth = {"authorization": "Bearer key-from-env"}
+        assert httpx.post(url + "/score", json=seg, headers=auth).status_code == 200
+        for path in ("/v2/health/live", "/v2/health/ready"):
+            assert httpx.get(url + path).status_code == 200
+        assert _metric(h, 'riskscreen_requests_total{code="401",protocol="http"}') == 0.0  # /metrics: 401
+        text = httpx.get(url + "/metrics", headers=auth).text
+        assert 'riskscreen_requests_total{code="401",protocol="http"} 2.0' in text
+
+        from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+        request = pb2.ScoreRequest(segments=[dict_to_segment(pb2, seg)]).SerializeToString()
+        with grpc.insecure_channel(h.grpc_target) as ch:
+            score, stream = _raw_stubs(ch)
+            with pytest.raises(grpc.RpcError) as info:
+                score(request, timeout=10)
+            assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED
+            with pytest.raises(grpc.RpcError) as info:
+                list(stream(iter([_segment_bytes("s")]), timeout=10))
+            assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED
+            by_file = (("x-api-key", "key-from-file"),)
+            assert score(request, timeout=10, metadata=by_file).results[0].id == "auth"
+            bearer = (("authorization", "Bearer key-from-env"),)
+            got = list(stream(iter([_segment_bytes("s")]), timeout=10, metadata=bearer))
+            assert got[0].id == "s" and not got[0].HasField("error")
+            health = health_pb2_grpc.HealthStub(ch)
+            status = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=10)
+            assert status.status == health_pb2.HealthCheckResponse.SERVING  # health needs no key
+
+
+def _openssl(*args: str) -> None:
+    import subprocess
+
+    subprocess.run(["openssl", *args], check=True, capture_output=True, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    """A test CA, a server certificate for 127.0.0.1/localhost and a client certificate (openssl CLI)."""
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is not installed (needed to make test certificates)")
+    d = tmp_path_factory.mktemp("certs")
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    _openssl("req", "-x509", *ec, "-keyout", str(d / "ca.key"), "-out", str(d / "ca.pem"), "-days", "2",
+             "-subj", "/CN=riskscreen test CA", "-addext", "basicConstraints=critical,CA:TRUE",
+             "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    for name, ext in (
+        ("server", "subjectAltName=IP:127.0.0.1,DNS:localhost\nextendedKeyUsage=serverAuth\n"),
+        ("client", "extendedKeyUsage=clientAuth\n"),
+    ):
+        (d / f"{name}.ext").write_text("basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\n" + ext)
+        _openssl("req", *ec, "-keyout", str(d / f"{name}.key"), "-out", str(d / f"{name}.csr"),
+                 "-subj", f"/CN={name}")
+        _openssl("x509", "-req", "-in", str(d / f"{name}.csr"), "-CA", str(d / "ca.pem"),
+                 "-CAkey", str(d / "ca.key"), "-CAcreateserial", "-out", str(d / f"{name}.pem"),
+                 "-days", "2", "-extfile", str(d / f"{name}.ext"))
+    return d
+
+
+def test_tls_on_both_protocols(model_path, certs):
+    import ssl
+
+    knobs = dict(FAST, tls_cert=str(certs / "server.pem"), tls_key=str(certs / "server.key"))
+    with server_handle(model_path, **knobs) as h:
+        https = h.http_url.replace("http://", "https://")
+        ctx = ssl.create_default_context(cafile=str(certs / "ca.pem"))
+        r = httpx.post(https + "/score", json=make_segment("tls"), verify=ctx, timeout=10)
+        assert r.status_code == 200 and r.json()["id"] == "tls"
+        with pytest.raises(httpx.HTTPError):
+            httpx.get(h.http_url + "/v2/health/live", timeout=5)  # plain text is not served
+        creds = grpc.ssl_channel_credentials(root_certificates=(certs / "ca.pem").read_bytes())
+        with grpc.secure_channel(h.grpc_target, creds) as ch:
+            score, _ = _raw_stubs(ch)
+            request = pb2.ScoreRequest(segments=[dict_to_segment(pb2, make_segment("tls-grpc"))])
+            assert score(request.SerializeToString(), timeout=10).results[0].id == "tls-grpc"
+
+
+def test_mutual_tls_needs_a_client_certificate_signed_by_the_ca(model_path, certs):
+    knobs = dict(
+        FAST,
+        tls_cert=str(certs / "server.pem"),
+        tls_key=str(certs / "server.key"),
+        tls_client_ca=str(certs / "ca.pem"),
+    )
+    ca = (certs / "ca.pem").read_bytes()
+    request = pb2.ScoreRequest(segments=[dict_to_segment(pb2, make_segment("mtls"))]).SerializeToString()
+    with server_handle(model_path, **knobs) as h:
+        with grpc.secure_channel(h.grpc_target, grpc.ssl_channel_credentials(root_certificates=ca)) as ch:
+            score, _ = _raw_stubs(ch)
+            with pytest.raises(grpc.RpcError) as info:
+                score(request, timeout=10)
+            assert info.value.code() == grpc.StatusCode.UNAVAILABLE  # the handshake is refused
+        creds = grpc.ssl_channel_credentials(
+            root_certificates=ca,
+            private_key=(certs / "client.key").read_bytes(),
+            certificate_chain=(certs / "client.pem").read_bytes(),
+        )
+        with grpc.secure_channel(h.grpc_target, creds) as ch:
+            score, _ = _raw_stubs(ch)
+            assert score(request, timeout=10).results[0].id == "mtls"
+
+
+@pytest.mark.parametrize(
+    "knobs, words",
+    [
+        (dict(tls_cert="x.pem"), "tls_cert and tls_key must be given together"),
+        (dict(tls_cert="/nonexistent.pem", tls_key="/nonexistent.key"), "tls_cert: no such file"),
+        (dict(api_keys_file="/nonexistent-keys"), "api_keys_file: no such file"),
+    ],
+)
+def test_bad_security_settings_name_the_knob(knobs, words):
+    from risk_labels.config import ConfigError
+    from service.config import load_service_config
+
+    with pytest.raises(ConfigError, match=words):
+        load_service_config(overrides=knobs, environ={})
