@@ -630,3 +630,71 @@ def test_bad_security_settings_name_the_knob(knobs, words):
 
     with pytest.raises(ConfigError, match=words):
         load_service_config(overrides=knobs, environ={})
+
+
+# --- the bad-input battery: never a 5xx / UNKNOWN, never a hang, nothing lost -----------------------
+
+BAD_HTTP_BODIES = [
+    b"",
+    b"null",
+    b"true",
+    b"42",
+    b'"a segment"',
+    b"{",
+    b"[" * 5000,
+    b"{\"a\":" * 3000 + b"1" + b"}" * 3000,
+    b"\xff\xfe\x00garbage",
+    b'{"id": "\\ud800", "agents": []}',
+    b'{"id": "x", "dt": 1e400, "agents": []}',
+    b'{"id": "x", "dt": NaN, "agents": []}',
+    b'{"id": 12345678901234567890123456789, "agents": []}',
+    b'[[], {}, null, "x", 1]',
+    b'{"id": "x", "agents": [{"id": "a", "x": [1e309]}]}',
+    b'{"id": "x", "agents": {"id": "a"}}',
+    b'{"id": "x", "map": {"polylines": [{"type": "lane", "points": [[1]]}]}, "agents": []}',
+    b'{"id": "x", "id": "y"}',
+    b"\xef\xbb\xbf{}",
+]
+
+
+def test_bad_input_battery_http(server):
+    with httpx.Client(base_url=server.http_url, timeout=10) as c:
+        for body in BAD_HTTP_BODIES:
+            r = c.post("/score", content=body, headers={"content-type": "application/json"})
+            assert 400 <= r.status_code < 500, (body[:60], r.status_code, r.text[:300])
+            assert r.json()["code"] and r.headers["x-request-id"], body[:60]
+        assert c.post("/score", json=make_segment("still-serving")).status_code == 200
+
+
+def test_bad_input_battery_grpc(server):
+    seg = dict_to_segment(pb2, make_segment("g"))
+    nan = pb2.Segment()
+    nan.CopyFrom(seg)
+    nan.agents[0].x[3] = float("nan")
+    short = pb2.Segment()
+    short.CopyFrom(seg)
+    del short.agents[1].y[:]
+    unary_bodies = [
+        b"",
+        GARBAGE,
+        b"\x0a\x05\xff\xff\xff\xff\xff",  # a Segment whose id is not UTF-8
+        pb2.ScoreRequest(segments=[nan]).SerializeToString(),
+        pb2.ScoreRequest(segments=[short]).SerializeToString(),
+        pb2.ScoreRequest(segments=[pb2.Segment()]).SerializeToString(),
+        pb2.ScoreRequest(segments=[seg] * 300).SerializeToString(),
+    ]
+    stream_messages = [GARBAGE, b"\x0a\x02\xc3\x28", b"", nan.SerializeToString(), short.SerializeToString(),
+                       seg.SerializeToString()]
+    with grpc.insecure_channel(server.grpc_target) as ch:
+        score, stream = _raw_stubs(ch)
+        for body in unary_bodies:
+            with pytest.raises(grpc.RpcError) as info:
+                score(body, timeout=10)
+            refused = (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.RESOURCE_EXHAUSTED)
+            assert info.value.code() in refused, (body[:40], info.value.code(), info.value.details())
+        call = stream(iter(stream_messages), timeout=30)
+        results = list(call)
+        assert call.code() == grpc.StatusCode.OK
+    assert len(results) == len(stream_messages)  # one answer per message, in order
+    assert [r.error.code for r in results[:-1]] == ["INVALID_ARGUMENT"] * (len(stream_messages) - 1)
+    assert results[-1].id == "g" and not results[-1].HasField("error")
