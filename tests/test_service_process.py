@@ -270,7 +270,8 @@ def test_serve_with_no_model_argument_serves_the_bundled_model():
         server.wait_ready(timeout_s=300)
         with HttpClient(server.http_url) as c:
             info = c.model_info()
-            assert info["path"] == str(BUNDLED_MODEL_PATH) and info["name"] == BUNDLED_MODEL_PATH.stem
+            assert "path" not in info and info["name"] == BUNDLED_MODEL_PATH.stem  # no paths in answers
+            assert server.wait_event("listening", 5)["path"] == str(BUNDLED_MODEL_PATH)  # the log has it
             result = c.score(make_segment("bundled"))
         assert result["id"] == "bundled" and result["model_version"] == info["version"]
         os.kill(server.proc.pid, signal.SIGTERM)
