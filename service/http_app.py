@@ -62,6 +62,7 @@ def _server_version() -> str:
 
 
 SWAGGER_ASSETS = _swagger_assets()
+SINK_PRIVATE = frozenset({"database", "last_error"})
 SERVER_VERSION = _server_version()
 _OIP_TYPES = {"float": "FP32", "double": "FP64", "bool": "BOOL", "int64": "INT64", "int32": "INT32"}
 
@@ -430,7 +431,9 @@ def create_app(core: ScoringCore) -> FastAPI:
         ok = core.ready and not core.draining
         body: dict[str, Any] = {"ready": ok}
         if getattr(core, "sink", None) is not None:  # reported only: a database outage is spooled
-            body["sink"] = core.sink.status()
+            # state and counts only: the database URL and error texts (paths) stay in the log
+            status = core.sink.status()
+            body["sink"] = {k: v for k, v in status.items() if k not in SINK_PRIVATE}
         return JSONResponse(body, status_code=200 if ok else 503)
 
     @app.get("/metrics", summary="Prometheus metrics", response_class=Response)

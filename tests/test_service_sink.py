@@ -221,8 +221,10 @@ def test_full_disk_while_spooling_is_a_clear_error_and_the_service_keeps_serving
             assert ready.status_code == 200
             sink = ready.json()["sink"]
             assert sink["state"] == "dropping" and sink["dropped"] == 15
-            assert "No space left on device" in sink["last_error"] and "cannot write" in sink["last_error"]
-            assert "refused" in sink["last_error"].lower()  # and why it had to spool
+            assert "last_error" not in sink and "database" not in sink  # paths stay in the log
+            last_error = srv.core.sink.status()["last_error"]
+            assert "No space left on device" in last_error and "cannot write" in last_error
+            assert "refused" in last_error.lower()  # and why it had to spool
             assert client.get("/v2/health/live").status_code == 200
             assert _sink_metrics(srv.http_url)["dropped"] == 15
             assert client.post("/score", json=make_segment("still-serving")).status_code == 200
