@@ -117,8 +117,12 @@ def _http_result(response: httpx.Response) -> Any:
 class HttpClient(_ClosedOnExit):
     """Synchronous HTTP client (httpx, keep-alive)."""
 
-    def __init__(self, base_url: str, timeout_s: float = 60.0) -> None:
-        self._http = httpx.Client(base_url=base_url, timeout=timeout_s)
+    def __init__(
+        self, base_url: str, timeout_s: float = 60.0, *, api_key: str | None = None, verify: Any = True
+    ) -> None:
+        """`api_key`: sent as x-api-key; `verify`: httpx's TLS verification (a CA file's ssl context)."""
+        headers = {"x-api-key": api_key} if api_key else None
+        self._http = httpx.Client(base_url=base_url, timeout=timeout_s, headers=headers, verify=verify)
 
     def score(
         self,
@@ -199,9 +203,22 @@ def _score_results(response: Any, single: bool) -> Any:
 class GrpcClient(_ClosedOnExit):
     """Synchronous gRPC client: `score` (unary, a batch) and `stream` (bidirectional)."""
 
-    def __init__(self, target: str, max_message_bytes: int = MAX_MESSAGE_BYTES) -> None:
-        self._channel = grpc.insecure_channel(target, options=_channel_options(max_message_bytes))
+    def __init__(
+        self,
+        target: str,
+        max_message_bytes: int = MAX_MESSAGE_BYTES,
+        *,
+        api_key: str | None = None,
+        credentials: grpc.ChannelCredentials | None = None,
+    ) -> None:
+        """`api_key`: sent as x-api-key metadata; `credentials`: TLS (grpc.ssl_channel_credentials)."""
+        options = _channel_options(max_message_bytes)
+        if credentials is None:
+            self._channel = grpc.insecure_channel(target, options=options)
+        else:
+            self._channel = grpc.secure_channel(target, credentials, options=options)
         self.stub = pb2_grpc.RiskScorerStub(self._channel)
+        self._auth = (("x-api-key", api_key),) if api_key else ()
 
     def score(
         self,
@@ -213,7 +230,8 @@ class GrpcClient(_ClosedOnExit):
         """One segment -> one result dict; a list -> a list. Raises ScoringError on a refused call."""
         single, request = _score_request(segments)
         try:
-            response = self.stub.Score(request, timeout=timeout_s, metadata=_metadata(request_id))
+            meta = _metadata(request_id) + self._auth
+            response = self.stub.Score(request, timeout=timeout_s, metadata=meta)
         except grpc.RpcError as exc:
             raise _rpc_error(exc) from None
         return _score_results(response, single)
@@ -228,7 +246,8 @@ class GrpcClient(_ClosedOnExit):
         """Results in the order sent; a bad segment yields {"id", "error": {code, message, field}}."""
         messages = (dict_to_segment(pb2, s) for s in segments)
         try:
-            for r in self.stub.ScoreStream(messages, timeout=timeout_s, metadata=_metadata(request_id)):
+            meta = _metadata(request_id) + self._auth
+            for r in self.stub.ScoreStream(messages, timeout=timeout_s, metadata=meta):
                 yield result_to_dict(r)
         except grpc.RpcError as exc:
             raise _rpc_error(exc) from None

@@ -537,6 +537,11 @@ def test_api_keys_guard_both_protocols_but_not_health(model_path, tmp_path):
             bearer = (("authorization", "Bearer key-from-env"),)
             got = list(stream(iter([_segment_bytes("s")]), timeout=10, metadata=bearer))
             assert got[0].id == "s" and not got[0].HasField("error")
+            with GrpcClient(h.grpc_target, api_key="key-from-file") as g:
+                assert g.score(make_segment("k"))["id"] == "k"
+                assert next(g.stream(iter([make_segment("ks")])))["id"] == "ks"
+            with HttpClient(url, api_key="key-from-env") as c:
+                assert c.score(make_segment("kh"))["id"] == "kh"
             health = health_pb2_grpc.HealthStub(ch)
             status = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=10)
             assert status.status == health_pb2.HealthCheckResponse.SERVING  # health needs no key
@@ -589,6 +594,8 @@ def test_tls_on_both_protocols(model_path, certs):
             score, _ = _raw_stubs(ch)
             request = pb2.ScoreRequest(segments=[dict_to_segment(pb2, make_segment("tls-grpc"))])
             assert score(request.SerializeToString(), timeout=10).results[0].id == "tls-grpc"
+        with HttpClient(https, verify=ctx) as c, GrpcClient(h.grpc_target, credentials=creds) as g:
+            assert c.score(make_segment("c"))["id"] == "c" and g.score(make_segment("g"))["id"] == "g"
 
 
 def test_mutual_tls_needs_a_client_certificate_signed_by_the_ca(model_path, certs):
