@@ -238,9 +238,10 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                     core.metrics.requests.labels("grpc-stream", "OK").inc()
                 yield result
             # every owed result is sent; now say why the stream ends
+            await asyncio.wait({reader})  # it has put its end marker: done, or a step from it
             if reader.cancelled() and self.closing:
                 status, detail = grpc.StatusCode.UNAVAILABLE, "the server is shutting down; retry elsewhere"
-            elif reader.exception() is not None:
+            elif not reader.cancelled() and reader.exception() is not None:
                 exc = reader.exception()
                 code = getattr(exc, "code", None)
                 status = code() if callable(code) else grpc.StatusCode.INTERNAL
