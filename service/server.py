@@ -126,6 +126,9 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
         api_keys=bool(cfg.api_keys or cfg.api_keys_file),
         **runtime.describe(),
     )
+    if cfg.host not in ("127.0.0.1", "::1", "localhost") and not (cfg.api_keys or cfg.api_keys_file):
+        log_event("warning_open_bind", host=cfg.host, message="not loopback and no API keys: anyone who "
+                  "reaches this address can score (see --api-keys-file, --tls-cert)")
     if on_started is not None:
         on_started(running)
 

@@ -621,6 +621,14 @@ def test_mutual_tls_needs_a_client_certificate_signed_by_the_ca(model_path, cert
         with grpc.secure_channel(h.grpc_target, creds) as ch:
             score, _ = _raw_stubs(ch)
             assert score(request, timeout=10).results[0].id == "mtls"
+        import ssl
+
+        https = h.http_url.replace("http://", "https://") + "/v2/health/live"
+        ctx = ssl.create_default_context(cafile=str(certs / "ca.pem"))
+        with pytest.raises(httpx.HTTPError):  # HTTPS without a client certificate
+            httpx.get(https, verify=ctx, timeout=5)
+        ctx.load_cert_chain(str(certs / "client.pem"), str(certs / "client.key"))
+        assert httpx.get(https, verify=ctx, timeout=5).status_code == 200
 
 
 @pytest.mark.parametrize(
