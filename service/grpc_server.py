@@ -28,6 +28,7 @@ log = logging.getLogger("riskscreen.service")
 SERVICE_NAME = pb2.DESCRIPTOR.services_by_name["RiskScorer"].full_name
 REQUEST_ID_KEY = "x-request-id"
 REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
+RETRY_AFTER_KEY = "retry-after-s"  # trailing metadata of RESOURCE_EXHAUSTED: the estimated wait, s
 
 _STATUS = {
     InputError: grpc.StatusCode.INVALID_ARGUMENT,
@@ -133,6 +134,7 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         await context.send_initial_metadata(((REQUEST_ID_KEY, rid),))
         t0 = time.perf_counter()
         status, message = grpc.StatusCode.OK, ""
+        trailers: tuple[tuple[str, str], ...] = ()
         n = 0
         try:
             request = _decode(pb2.ScoreRequest, raw, self.core.cfg.max_payload_bytes, "ScoreRequest")
@@ -153,6 +155,8 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
             status, message = _STATUS[type(exc)], str(exc)
             if isinstance(exc, InputError):
                 self.core.metrics.rejected_requests.labels("invalid").inc()
+            if isinstance(exc, QueueFull) and exc.retry_after_s is not None:
+                trailers = ((RETRY_AFTER_KEY, f"{exc.retry_after_s:.3f}"),)
         except asyncio.CancelledError:
             status = _cancel_status(context)
             message = "deadline passed" if status is grpc.StatusCode.DEADLINE_EXCEEDED else "client cancelled"
@@ -174,7 +178,7 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                 error=message or None,
             )
         if status is not grpc.StatusCode.OK:
-            await context.abort(status, message)
+            await context.abort(status, message, trailing_metadata=trailers)
         return response
 
     async def _score_message(self, raw: bytes, deadline: float) -> Any:

@@ -369,17 +369,19 @@ def test_overload_refuses_at_once_instead_of_accepting_work_that_would_expire(mo
             with httpx.Client(base_url=handle.http_url, timeout=10) as c:
                 _wait_for(lambda: handle.core.batcher.depth > 0, what="a backlog")
                 r = c.post("/score", json=make_segment("tight"), headers={"x-request-timeout": "0.05"})
-            codes = []
+            codes, hints = [], []
             for f in futures:
                 try:
                     f.result()
                     codes.append("OK")
                 except grpc.RpcError as exc:
                     codes.append(exc.code().name)
+                    hints += [float(v) for k, v in exc.trailing_metadata() or () if k == "retry-after-s"]
         assert r.status_code == 503 and r.json()["code"] == "RESOURCE_EXHAUSTED"
         assert int(r.headers["retry-after"]) >= 1 and "estimated wait" in r.json()["error"]
         assert set(codes) <= {"OK", "RESOURCE_EXHAUSTED"}, codes  # none accepted and then expired
         assert "OK" in codes and "RESOURCE_EXHAUSTED" in codes
+        assert hints and all(h > 0 for h in hints)  # gRPC's Retry-After: trailing metadata
         assert _metric(handle, 'riskscreen_rejected_segments_total{reason="deadline"}') == deadline_before
         assert _metric(handle, 'riskscreen_rejected_segments_total{reason="deadline_unmeetable"}') >= 1
     finally:
