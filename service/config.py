@@ -68,14 +68,28 @@ class ServiceConfig:
     )
     intra_op_threads: int = _knob(0, "onnxruntime intra-op threads (0 = onnxruntime's default)")
     warmup: bool = _knob(True, "run every shape bucket once before reporting ready")
-    drain_grace_s: float = _knob(30.0, "s after SIGTERM to answer queued work before exiting anyway")
-    retry_after_s: int = _knob(1, "Retry-After seconds sent with 503 responses")
+    drain_grace_s: float = _knob(
+        20.0, "s after SIGTERM to answer queued work before exiting anyway (idle streams end at once)"
+    )
+    retry_after_s: int = _knob(
+        1, "Retry-After seconds of 503 answers that have no measured wait (draining, before the first batch)"
+    )
     log_level: str = _knob("info", "log level (debug, info, warning, error)")
     sink: str = _knob("", "database URL every scored segment is written to (sqlite:///PATH or "
                       "postgresql+psycopg://USER@HOST/DB); empty = no sink")
     sink_spool: str = _knob("", "folder where the sink keeps results while its database is down "
                             "(default: <tmp>/riskscreen-spool)")
     sink_queue_segments: int = _knob(10000, "results the sink buffers in memory; more are dropped (counted)")
+    api_keys_file: str = _knob(
+        "", "file of accepted API keys, one per line (# comments); with it or api_keys set, every "
+        "request but health needs one (x-api-key or Authorization: Bearer)"
+    )
+    api_keys: str = _knob("", "accepted API keys, comma-separated (prefer api_keys_file); empty = none")
+    tls_cert: str = _knob("", "PEM certificate (chain) for TLS on both ports; empty = plain text")
+    tls_key: str = _knob("", "PEM private key of tls_cert")
+    tls_client_ca: str = _knob(
+        "", "PEM CA bundle: with it, clients must present a certificate it signed (mutual TLS, both ports)"
+    )
 
     def __post_init__(self) -> None:
         positive = (
@@ -104,6 +118,13 @@ class ServiceConfig:
                 raise ConfigError(f"{name} must hold positive sizes, got {getattr(self, name)}")
         if not self.providers:
             raise ConfigError("providers must name at least one onnxruntime execution provider")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ConfigError("tls_cert and tls_key must be given together")
+        if self.tls_client_ca and not self.tls_cert:
+            raise ConfigError("tls_client_ca (mutual TLS) needs tls_cert and tls_key")
+        for name in ("tls_cert", "tls_key", "tls_client_ca", "api_keys_file"):
+            if getattr(self, name) and not os.path.isfile(getattr(self, name)):
+                raise ConfigError(f"{name}: no such file {getattr(self, name)!r}")
         if self.sink:
             from service.sink import check_url  # sqlalchemy only when a sink is configured
 
@@ -168,3 +189,24 @@ def load_service_config(
             raise ConfigError(f"unknown service setting {name!r}")
         merged[name] = parse_knob(name, value) if isinstance(value, str) else value
     return load_config(ServiceConfig, toml_path, merged)
+
+
+def _default_text(name: str) -> str:
+    field = {f.name: f for f in dataclasses.fields(ServiceConfig)}[name]
+    value = field.default_factory() if field.default is dataclasses.MISSING else field.default  # type: ignore[misc]
+    if isinstance(value, tuple | list):
+        return ",".join(str(v) for v in value)
+    text = str(value)
+    root = str(REPO_ROOT) + os.sep
+    return text[len(root) :] if text.startswith(root) else text
+
+
+def settings_table() -> str:
+    """The settings table of docs/SERVICE.md, from the knobs themselves (a test keeps them equal).
+
+    Print it with `python -c "from service.config import settings_table; print(settings_table())"`."""
+    rows = ["| option | env var | default | meaning |", "|---|---|---|---|"]
+    for name in knob_names():
+        flag = "--" + name.replace("_", "-")
+        rows.append(f"| `{flag}` | `{env_var(name)}` | `{_default_text(name)}` | {knob_help(name)} |")
+    return "\n".join(rows)

@@ -7,27 +7,133 @@ clear error per bad field.
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import json
+import logging
 import math
+import re
 import time
 import uuid
 from typing import Any
 
+import numpy as np
 import orjson
 from fastapi import FastAPI, Request
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from starlette.requests import ClientDisconnect
 
 from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, QueueFull, ScoringCore
 from service.logs import log_request
+from service.security import API_KEY_HEADER, HTTP_EXEMPT, key_ok, load_api_keys
 
 REQUEST_ID_HEADER = "x-request-id"
 TIMEOUT_HEADER = "x-request-timeout"
 MAX_TIMEOUT_S = 3600.0
+MAX_JSON_DEPTH = 64
+"""Deepest nesting of arrays/objects a /score body may have (a segment needs 7); checked on the
+bytes before parsing, so a deeply nested body never reaches a recursive parser."""
+DISCONNECT_POLL_S = 0.05
+OFF_LOOP_BODY_BYTES = 64 * 1024
+"""/score bodies larger than this are parsed and validated in a worker thread, not on the loop."""
+CLIENT_CLOSED = 499  # nginx's "client closed request": logged and counted, never sent
+
+log = logging.getLogger("riskscreen.service")
+
+
+def _swagger_assets() -> str | None:
+    try:
+        import swagger_ui_bundle
+    except ImportError:
+        return None
+    return str(swagger_ui_bundle.swagger_ui_path)
+
+
+def _server_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("riskscreen")
+    except PackageNotFoundError:
+        return "0"
+
+
+SWAGGER_ASSETS = _swagger_assets()
+SINK_PRIVATE = frozenset({"database", "last_error"})
+SERVER_VERSION = _server_version()
+_OIP_TYPES = {"float": "FP32", "double": "FP64", "bool": "BOOL", "int64": "INT64", "int32": "INT32"}
+
+
+def _tensor_metadata(t: Any) -> dict[str, Any]:
+    """An onnxruntime NodeArg -> Open Inference Protocol tensor metadata (-1 = variable size)."""
+    kind = t.type.removeprefix("tensor(").removesuffix(")")
+    return {
+        "name": t.name,
+        "datatype": _OIP_TYPES.get(kind, kind.upper()),
+        "shape": [d if isinstance(d, int) else -1 for d in t.shape],
+    }
 
 
 class PayloadTooLarge(Exception):
     pass
+
+
+class ClientGone(Exception):
+    """The HTTP client disconnected before its answer was ready: nothing more is computed."""
+
+
+class WrongContentType(Exception):
+    pass
+
+
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.S)
+_OPENERS = np.frombuffer(b"[{", np.uint8)
+_CLOSERS = np.frombuffer(b"]}", np.uint8)
+
+
+def _outside_strings(body: bytes) -> bytes:
+    """The body with every JSON string emptied, so brackets and colons in text do not count."""
+    return _JSON_STRING.sub(b'""', body) if b'"' in body else body
+
+
+def json_nesting_depth(stripped: bytes) -> int:
+    """Deepest array/object nesting of a JSON text (strings already emptied); vectorised."""
+    arr = np.frombuffer(stripped, np.uint8)
+    brackets = arr[np.isin(arr, np.concatenate([_OPENERS, _CLOSERS]))]
+    if brackets.size == 0:
+        return 0
+    steps = np.where(np.isin(brackets, _OPENERS), 1, -1).astype(np.int64)
+    return int(np.cumsum(steps).max())
+
+
+def _count_parsed_keys(value: Any) -> int:
+    """Keys of the objects in a parsed JSON value. A list is looked into only when its first
+    member is an object or a list of non-scalars, so coordinate lists cost nothing; a list that
+    hides an object further in is undercounted, which only sends the body down the exact path."""
+    n, stack = 0, [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, dict):
+            n += len(v)
+            stack.extend(v.values())
+        elif isinstance(v, list) and v:
+            first = v[0]
+            nested = isinstance(first, list) and first and isinstance(first[0], dict | list)
+            if isinstance(first, dict) or nested:
+                stack.extend(v)
+    return n
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise InputError.one("body", f"duplicate key {key!r} in a JSON object", "json_duplicate_key")
+        out[key] = value
+    return out
 
 
 def _error(
@@ -60,11 +166,71 @@ async def _read_body(request: Request, limit: int) -> bytes:
 
 def _load_json(body: bytes) -> Any:
     """orjson for speed; the standard parser as the fallback, which reads NaN / Infinity literals
-    so that validation can name the field they are in (and words other errors its own way)."""
+    so that validation can name the field they are in (and words other errors its own way).
+
+    Before parsing, the nesting depth is capped at MAX_JSON_DEPTH (a cheap scan of the bytes);
+    after it, duplicate object keys are refused: the colons outside strings must match the keys
+    parsed, and only when they do not is the body re-read key by key to name the duplicate."""
+    stripped = _outside_strings(body)
+    if stripped.count(b"[") + stripped.count(b"{") > MAX_JSON_DEPTH:
+        depth = json_nesting_depth(stripped)
+        if depth > MAX_JSON_DEPTH:
+            msg = f"JSON nested {depth} levels deep; at most {MAX_JSON_DEPTH} are allowed"
+            raise InputError.one("body", msg, "json_too_deep")
     try:
-        return orjson.loads(body)
+        payload = orjson.loads(body)
     except orjson.JSONDecodeError:
-        return json.loads(body)
+        payload = json.loads(body)
+    if stripped.count(b":") != _count_parsed_keys(payload):
+        json.loads(body, object_pairs_hook=_no_duplicate_keys)  # raises InputError naming the key
+    return payload
+
+
+def _check_content_type(request: Request) -> None:
+    raw = request.headers.get("content-type", "")
+    media = raw.split(";", 1)[0].strip().lower()
+    if media != "application/json" and not (media.startswith("application/") and media.endswith("+json")):
+        shown = f"{raw!r}" if raw else "none"
+        raise WrongContentType(f"Content-Type must be application/json, got {shown}")
+
+
+RAW_RECEIVE_KEY = "riskscreen.raw_receive"
+
+
+class _KeepRawReceive:
+    """Outermost ASGI middleware: keeps the server's own `receive` in the scope, because the
+    `@app.middleware("http")` wrapper hides a disconnect from `request.is_disconnected()`."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] == "http":
+            scope[RAW_RECEIVE_KEY] = receive
+        await self.app(scope, receive, send)
+
+
+async def client_disconnected(request: Request) -> bool:
+    """True once the HTTP client has gone away (never waits)."""
+    raw = request.scope.get(RAW_RECEIVE_KEY)
+    return await (Request(request.scope, raw) if raw is not None else request).is_disconnected()
+
+
+async def _unless_disconnected(request: Request, work: Any) -> Any:
+    """Await `work`, cancelling it (its queued segments are then never computed) if the client
+    disconnects meanwhile; ClientGone then."""
+    task = asyncio.ensure_future(work)
+    try:
+        while True:
+            done, _ = await asyncio.wait({task}, timeout=DISCONNECT_POLL_S)
+            if done:
+                return task.result()
+            if await client_disconnected(request):
+                task.cancel()
+                raise ClientGone("the client disconnected before its answer was ready")
+    finally:
+        if not task.done():
+            task.cancel()
 
 
 def dump_json(content: Any) -> bytes:
@@ -95,22 +261,49 @@ def create_app(core: ScoringCore) -> FastAPI:
         title="riskscreen scoring service",
         version=core.runtime.version,
         description="Scores driving segments: per-agent future risk, scenario score, top-K futures.",
+        docs_url=None,  # served below from the installed swagger-ui-bundle: works offline
+        redoc_url=None,
     )
     schemas = core.schemas
     metrics = core.metrics
+    # parsing large bodies: its own threads (not the model's, not asyncio's default executor)
+    decode_pool = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="riskscreen-decode")
     retry_after = {"Retry-After": str(core.cfg.retry_after_s)}
+
+    api_keys = load_api_keys(core.cfg)
 
     @app.middleware("http")
     async def request_context(request: Request, call_next):
-        """Request id (from x-request-id or new), one JSON log line, request metrics."""
+        """Request id (from x-request-id or new), API key check, one JSON log line, request metrics."""
         rid = request.headers.get(REQUEST_ID_HEADER) or uuid.uuid4().hex
         request.state.request_id = rid
         request.state.segments = 0
         t0 = time.perf_counter()
-        response = await call_next(request)
+        try:
+            headers = request.headers
+            if (
+                api_keys
+                and request.url.path not in HTTP_EXEMPT
+                and not key_ok(api_keys, headers.get(API_KEY_HEADER), headers.get("authorization"))
+            ):
+                request.state.error = "missing or unknown API key"
+                response = _error(
+                    401,
+                    "UNAUTHENTICATED",
+                    f"missing or unknown API key (send it as {API_KEY_HEADER} or Authorization: Bearer)",
+                    rid,
+                    headers={"WWW-Authenticate": "Bearer"},
+                )
+            else:
+                response = await call_next(request)
+        except Exception as exc:  # noqa: BLE001 - answered, logged and counted like any other error
+            log.exception("unhandled error in %s %s (request_id %s)", request.method, request.url.path, rid)
+            request.state.error = f"internal error ({type(exc).__name__})"
+            request.state.unhandled = True
+            response = _error(500, "INTERNAL", f"internal error; quote request id {rid}", rid)
         elapsed = time.perf_counter() - t0
         response.headers[REQUEST_ID_HEADER] = rid
-        if request.url.path == "/score":
+        if request.url.path == "/score" or getattr(request.state, "unhandled", False):
             metrics.request_seconds.labels("http").observe(elapsed)
             metrics.requests.labels("http", str(response.status_code)).inc()
             log_request(
@@ -124,12 +317,23 @@ def create_app(core: ScoringCore) -> FastAPI:
             )
         return response
 
+    def decode(body: bytes) -> tuple[Any, list[Any]]:
+        """Body bytes -> (JSON payload, prepared segments); InputError when anything is wrong."""
+        try:
+            payload = _load_json(body)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise InputError.one("body", f"not valid JSON: {exc}", "json_invalid") from None
+        parsed = core.parse(payload)
+        prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
+        return payload, [core.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
+
     @app.post(
         "/score",
         summary="Score one segment or a list of segments",
         response_model=schemas.Result | list[schemas.Result],
         responses={
             413: {"model": schemas.ErrorInfo, "description": "payload larger than max_payload_bytes"},
+            415: {"model": schemas.ErrorInfo, "description": "Content-Type is not application/json"},
             422: {
                 "model": schemas.ErrorInfo,
                 "description": "invalid input: `detail` names each field and reason",
@@ -166,28 +370,40 @@ def create_app(core: ScoringCore) -> FastAPI:
     async def score(request: Request) -> Response:
         rid = request.state.request_id
         try:
+            _check_content_type(request)
             body = await _read_body(request, core.cfg.max_payload_bytes)
-            try:
-                payload = _load_json(body)
-            except (ValueError, UnicodeDecodeError) as exc:
-                raise InputError.one("body", f"not valid JSON: {exc}", "json_invalid") from None
             timeout = _timeout_s(request)
-            parsed = core.parse(payload)
-            prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
-            prepared = [core.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
+            if len(body) <= OFF_LOOP_BODY_BYTES:
+                payload, prepared = decode(body)
+            else:  # a large body is parsed beside the event loop: health probes do not wait for it
+                loop = asyncio.get_running_loop()
+                payload, prepared = await loop.run_in_executor(decode_pool, decode, body)
             request.state.segments = len(prepared)
-            scored = await core.score(prepared, core.deadline_from_timeout(timeout))
+            if await client_disconnected(request):
+                raise ClientGone("the client disconnected before its segments were queued")
+            scored = await _unless_disconnected(
+                request, core.score(prepared, core.deadline_from_timeout(timeout))
+            )
+        except (ClientGone, ClientDisconnect) as exc:
+            request.state.error = str(exc) or "the client disconnected while sending the body"
+            return Response(status_code=CLIENT_CLOSED)  # nobody reads it; logged and counted as 499
+        except WrongContentType as exc:
+            request.state.error = str(exc)
+            core.metrics.rejected_requests.labels("unsupported_media_type").inc()
+            return _error(415, "UNSUPPORTED_MEDIA_TYPE", str(exc), rid)
         except PayloadTooLarge as exc:
             request.state.error = str(exc)
-            core.metrics.rejections.labels("payload_too_large").inc()
+            core.metrics.rejected_requests.labels("payload_too_large").inc()
             return _error(413, "PAYLOAD_TOO_LARGE", str(exc), rid)
         except InputError as exc:
             request.state.error = str(exc)
-            core.metrics.rejections.labels("invalid").inc()
+            core.metrics.rejected_requests.labels("invalid").inc()
             return _error(422, "INVALID_ARGUMENT", str(exc), rid, detail=exc.errors)
         except QueueFull as exc:
             request.state.error = str(exc)
-            return _error(503, "RESOURCE_EXHAUSTED", str(exc), rid, headers=retry_after)
+            wait = exc.retry_after_s
+            headers = retry_after if wait is None else {"Retry-After": str(max(1, math.ceil(wait)))}
+            return _error(503, "RESOURCE_EXHAUSTED", str(exc), rid, headers=headers)
         except Draining as exc:
             request.state.error = str(exc)
             return _error(503, "UNAVAILABLE", str(exc), rid, headers=retry_after)
@@ -215,7 +431,9 @@ def create_app(core: ScoringCore) -> FastAPI:
         ok = core.ready and not core.draining
         body: dict[str, Any] = {"ready": ok}
         if getattr(core, "sink", None) is not None:  # reported only: a database outage is spooled
-            body["sink"] = core.sink.status()
+            # state and counts only: the database URL and error texts (paths) stay in the log
+            status = core.sink.status()
+            body["sink"] = {k: v for k, v in status.items() if k not in SINK_PRIVATE}
         return JSONResponse(body, status_code=200 if ok else 503)
 
     @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
@@ -226,6 +444,64 @@ def create_app(core: ScoringCore) -> FastAPI:
     @app.get("/v1/model", summary="The served model: name, version, sha256, provider, input limits")
     async def model() -> dict[str, Any]:
         return core.model_info()
+
+    # -- Open Inference Protocol (v2) metadata and readiness ---------------------------------
+    runtime = core.runtime
+
+    def _unknown_model(name: str) -> JSONResponse:
+        return JSONResponse(
+            {"error": f"unknown model {name!r}; this server serves {runtime.name!r}", "code": "NOT_FOUND"},
+            status_code=404,
+        )
+
+    @app.get("/v2", summary="Server metadata (Open Inference Protocol)")
+    async def server_metadata() -> dict[str, Any]:
+        return {"name": "riskscreen", "version": SERVER_VERSION, "extensions": []}
+
+    @app.get("/v2/models/{name}", summary="Model metadata (Open Inference Protocol): its tensors")
+    async def model_metadata(name: str) -> Response:
+        if name != runtime.name:
+            return _unknown_model(name)
+        return JSONResponse(
+            {
+                "name": runtime.name,
+                "versions": [runtime.version],
+                "platform": "onnxruntime_onnx",
+                "inputs": [_tensor_metadata(t) for t in runtime.session.get_inputs()],
+                "outputs": [_tensor_metadata(t) for t in runtime.session.get_outputs()],
+            }
+        )
+
+    @app.get(
+        "/v2/models/{name}/ready",
+        summary="Model readiness (Open Inference Protocol)",
+        responses={503: {"description": "not ready"}, 404: {"description": "unknown model"}},
+    )
+    async def model_ready(name: str) -> Response:
+        if name != runtime.name:
+            return _unknown_model(name)
+        ok = core.ready and not core.draining
+        return JSONResponse({"name": name, "ready": ok}, status_code=200 if ok else 503)
+
+    # -- /docs without a CDN ----------------------------------------------------------------------
+    if SWAGGER_ASSETS is not None:
+        app.mount("/docs/assets", StaticFiles(directory=SWAGGER_ASSETS), name="swagger-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        if SWAGGER_ASSETS is None:  # swagger-ui-bundle missing: a plain page, still no CDN
+            return HTMLResponse(
+                f"<html><head><title>{app.title}</title></head><body><h1>{app.title}</h1>"
+                '<p>Swagger UI is not installed (pip install swagger-ui-bundle); the schema is at '
+                '<a href="/openapi.json">/openapi.json</a>.</p></body></html>'
+            )
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json",
+            title=f"{app.title} - docs",
+            swagger_js_url="/docs/assets/swagger-ui-bundle.js",
+            swagger_css_url="/docs/assets/swagger-ui.css",
+            swagger_favicon_url="/docs/assets/favicon-32x32.png",
+        )
 
     def openapi() -> dict[str, Any]:
         """FastAPI's schema plus the Segment models, which the hand-read /score body refers to."""
@@ -243,4 +519,5 @@ def create_app(core: ScoringCore) -> FastAPI:
         return doc
 
     app.openapi = openapi
+    app.add_middleware(_KeepRawReceive)  # added last = outermost
     return app

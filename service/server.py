@@ -3,8 +3,9 @@
 Start: load the model and maps, bind both ports (live at once), warm every shape bucket, then
 report ready. SIGTERM/SIGINT (or `ServerHandle.stop()`): readiness false and gRPC health
 NOT_SERVING at once, new work refused (503 / UNAVAILABLE), everything queued is scored and
-answered, then both servers stop; past `drain_grace_s` whatever is left is answered UNAVAILABLE
-and the process exits anyway.
+answered; then open streams send what they owe and end UNAVAILABLE, other open gRPC calls get
+FINAL_SEND_GRACE_S, and both servers stop. Past `drain_grace_s` whatever is left is answered
+UNAVAILABLE and the process exits anyway.
 """
 
 from __future__ import annotations
@@ -23,8 +24,12 @@ import uvicorn
 from service.config import ServiceConfig
 from service.logs import configure_logging, log_event
 from service.metrics import Metrics
+from service.security import uvicorn_tls
 
 STOP_POLL_S = 0.02
+FINAL_SEND_GRACE_S = 2.0
+"""After the queue is drained and streams were told to end: time for open gRPC calls to send
+their last message; then the rest (e.g. health Watch streams) is cancelled."""
 
 
 class _Uvicorn(uvicorn.Server):
@@ -79,6 +84,7 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
         max_agents=cfg.max_agents_per_segment,
     )
     maps = load_maps(cfg.maps)
+    metrics.model_info.labels(runtime.name, runtime.version, runtime.sha256, runtime.provider).set(1)
     core = ScoringCore(cfg, runtime, metrics, maps)
     from service.sink import open_sink
 
@@ -95,6 +101,7 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
         lifespan="off",
         timeout_graceful_shutdown=max(1, int(cfg.drain_grace_s)),
         log_level="warning",
+        **uvicorn_tls(cfg),
     )
     http = _Uvicorn(ucfg)
     grpc_server, grpc_port, health_servicer = create_grpc_server(core, cfg.host, cfg.grpc_port)
@@ -109,7 +116,19 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
             loop.add_signal_handler(sig, stop.set)
     while not http.started and not http_task.done():
         await asyncio.sleep(STOP_POLL_S)
-    log_event("listening", host=cfg.host, http_port=http_port, grpc_port=grpc_port, **runtime.describe())
+    log_event(
+        "listening",
+        host=cfg.host,
+        http_port=http_port,
+        grpc_port=grpc_port,
+        tls=bool(cfg.tls_cert),
+        mutual_tls=bool(cfg.tls_client_ca),
+        api_keys=bool(cfg.api_keys or cfg.api_keys_file),
+        **runtime.describe(),
+    )
+    if cfg.host not in ("127.0.0.1", "::1", "localhost") and not (cfg.api_keys or cfg.api_keys_file):
+        log_event("warning_open_bind", host=cfg.host, message="not loopback and no API keys: anyone who "
+                  "reaches this address can score (see --api-keys-file, --tls-cert)")
     if on_started is not None:
         on_started(running)
 
@@ -149,11 +168,16 @@ async def _drain(
     complete = await core.batcher.drained(cfg.drain_grace_s)
     if getattr(core, "sink", None) is not None:  # write (or spool) what the sink still holds
         await asyncio.get_running_loop().run_in_executor(None, core.sink.close, max(1.0, cfg.drain_grace_s))
-    # every accepted segment is answered now. gRPC first: open calls and streams get the rest of
-    # the grace period (new stream messages are answered UNAVAILABLE) while HTTP still answers
-    # 503; then HTTP closes its connections once their responses are written.
+    # every accepted segment is answered now. gRPC first: open streams send the results they owe
+    # and end UNAVAILABLE (an idle stream does not hold the exit); unary calls get the rest of
+    # the grace period while HTTP still answers 503; then HTTP closes its connections once their
+    # responses are written.
+    scorer = getattr(grpc_server, "riskscreen_scorer", None)
+    if scorer is not None:
+        scorer.end_streams()
+    # nothing is queued now, so what is still open only needs to send its last message
     left = max(0.5, cfg.drain_grace_s - (time.perf_counter() - t0))
-    await grpc_server.stop(grace=left)
+    await grpc_server.stop(grace=min(left, FINAL_SEND_GRACE_S))
     http.should_exit = True
     left = max(0.5, cfg.drain_grace_s - (time.perf_counter() - t0))
     with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):

@@ -244,7 +244,7 @@ def test_model_info_health_and_metrics(http, server, model_path):
         "riskscreen_batch_segments_bucket",
         "riskscreen_batch_agents_bucket",
         'riskscreen_requests_total{code="200",protocol="http"}',
-        'riskscreen_rejections_total{reason="invalid"}',
+        'riskscreen_rejected_requests_total{reason="invalid"}',
         "riskscreen_queue_depth",
         "riskscreen_ready 1.0",
     ):
@@ -309,7 +309,8 @@ def test_map_id_uses_maps_loaded_at_start(model_path, tmp_path):
         seg["map_id"] = "nowhere"
         with pytest.raises(ScoringError) as info:
             c.score(seg)
-        assert info.value.http_status == 422 and "tiny_map" in info.value.message
+        assert info.value.http_status == 422 and "unknown map 'nowhere'" in info.value.message
+        assert "tiny_map" not in info.value.message  # loaded maps are listed by /v1/model only
 
 
 # --- overload and deadlines -------------------------------------------------------------------------
@@ -332,7 +333,7 @@ def test_overload_returns_503_and_resource_exhausted_quickly_and_answers_accepte
             r = c.post("/score", json=make_segment("extra"))
         assert (
             r.status_code == 503
-            and r.headers["retry-after"] == "1"
+            and int(r.headers["retry-after"]) >= 1  # the estimated wait, whole seconds
             and r.json()["code"] == "RESOURCE_EXHAUSTED"
         )
         with GrpcClient(slow_server.grpc_target) as g, pytest.raises(ScoringError) as info:
@@ -343,10 +344,14 @@ def test_overload_returns_503_and_resource_exhausted_quickly_and_answers_accepte
         assert streamed[0]["error"]["code"] == "RESOURCE_EXHAUSTED"
         assert [r["id"] for r in accepted.result(30)] == ["q0", "q1", "q2", "q3"]
     metrics = HttpClient(slow_server.http_url).get("/metrics").text
-    assert 'riskscreen_rejections_total{reason="queue_full"} 3.0' in metrics
+    assert 'riskscreen_rejected_segments_total{reason="queue_full"} 3.0' in metrics
 
 
 def test_deadline_passed_in_queue_gives_504_and_deadline_exceeded_without_computing(slow_server):
+    from service.batcher import WaitEstimate
+
+    # forget the measured throughput, so admission lets the late requests in (as right after start)
+    slow_server.call(setattr, slow_server.core.batcher, "wait_estimate", WaitEstimate())
     before = slow_server.core.batcher.segments_computed
     with httpx.Client(base_url=slow_server.http_url, timeout=10.0) as c:
         r = c.post("/score", json=make_segment("late"), headers={"x-request-timeout": "0.2"})
