@@ -189,7 +189,7 @@ def bench_screen(n_files: int, runs: int, pg: PgDatabase, workdir: Path) -> None
     scorer = OnnxScreener(model, cfg)
     shards = window_shards(files, REPO / ".cache" / "windows", scorer.feature_cfg, progress=False)
     total = sum(k for _, k in shards)
-    meta = screen_metadata(scorer, None, cfg, files)
+    meta = screen_metadata(scorer, {}, cfg, files)
 
     def screen(with_db: bool) -> None:
         cols = screen_windows(iter_shard_windows(shards), scorer, None, cfg)

@@ -34,3 +34,22 @@ done
 # evaluation 2: the unseen location, screened by the model that never saw it
 "$RS" screen "$DATA/DR_USA_Roundabout_FT" --split runs/full_ft/split.json --model runs/full_ft/model.onnx \
     --cache-dir "$CACHE" -j 2 --out "$OUT/eval2_ranked.parquet" --report docs/screening/eval2
+
+# docs/screening/report.md: both reports in one file (figures stay in eval1/ and eval2/)
+.venv/bin/python - <<'PY'
+from pathlib import Path
+
+root = Path("docs/screening")
+parts = ["# Screening report: both evaluations", "",
+         "Made by `bench/run_screening_evaluations.sh` (commands and training runs listed there; protocol",
+         "in docs/SCREENING.md). Every number is on recording files the model never saw: evaluation 1",
+         "on held-out files of the five locations, evaluation 2 on a location left out of training.", ""]
+for name, title in (("eval1", "Evaluation 1: held-out recording files"),
+                    ("eval2", "Evaluation 2: an unseen location (DR_USA_Roundabout_FT)")):
+    text = (root / name / "report.md").read_text().splitlines()
+    body = [line.replace("](", f"]({name}/") if line.startswith("![") else line for line in text[1:]]
+    body = ["#" + line if line.startswith("#") else line for line in body]
+    parts += [f"## {title}", "", *body, ""]
+(root / "report.md").write_text("\n".join(parts))
+print("wrote", root / "report.md")
+PY
