@@ -47,13 +47,8 @@ DEFAULT_RECORDING = (
 )
 
 
-def pick_model(path: str | None) -> Path:
-    from service.config import BUNDLED_MODEL_PATH
-
-    if path:
-        return Path(path)
-    if BUNDLED_MODEL_PATH.is_file():
-        return BUNDLED_MODEL_PATH
+def pick_tiny() -> Path:
+    """The tiny untrained test network (exported once into .cache/bench)."""
     out = REPO / ".cache" / "bench" / "tiny.onnx"
     if not out.is_file():
         from model.export import export_tiny_for_tests
@@ -61,6 +56,16 @@ def pick_model(path: str | None) -> Path:
         out.parent.mkdir(parents=True, exist_ok=True)
         export_tiny_for_tests(out)
     return out
+
+
+def pick_model(path: str | None) -> Path:
+    from service.config import BUNDLED_MODEL_PATH
+
+    if path:
+        return Path(path)
+    if BUNDLED_MODEL_PATH.is_file():
+        return BUNDLED_MODEL_PATH
+    return pick_tiny()
 
 
 class Server:

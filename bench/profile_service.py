@@ -1,0 +1,123 @@
+"""Profile the serving path of one segment without the network: what costs CPU besides onnxruntime.
+
+    python bench/profile_service.py                   # tiny untrained network, 64 real segments
+    python bench/profile_service.py --model model/bundled/riskscreen-small.onnx --html out.html
+
+Runs, in this process and one thread, what a server does per request: HTTP (orjson body ->
+validation -> features -> onnxruntime -> decoding -> result JSON -> orjson) and gRPC (parse the
+serialized request -> validation -> ... -> Result message -> serialize), batch size 1, under
+pyinstrument (`pip install pyinstrument`, in the `dev` extra), and prints the profile plus the
+mean milliseconds per segment of each stage (the stage times are taken in a second, unprofiled pass).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))
+
+from bench_service import DEFAULT_RECORDING, pick_tiny  # noqa: E402
+
+MODEL_STAGE = "model: features+onnxruntime+decode"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", help="ONNX model (default: the tiny untrained test network)")
+    ap.add_argument("--recording", default=str(DEFAULT_RECORDING))
+    ap.add_argument("--segments", type=int, default=64)
+    ap.add_argument("--rounds", type=int, default=3, help="passes over the segments per protocol")
+    ap.add_argument("--html", help="also write pyinstrument's HTML report here")
+    args = ap.parse_args()
+
+    import orjson
+    from service_support import real_segments
+
+    from service.client import pb2
+    from service.config import load_service_config
+    from service.convert import dict_to_segment, scored_to_result
+    from service.core import ScoredSegment, ScoringCore
+    from service.grpc_server import RiskScorer
+    from service.http_app import dump_json
+    from service.metrics import Metrics
+    from service.runtime import ModelRuntime
+
+    model = Path(args.model) if args.model else pick_tiny()
+    cfg = load_service_config(overrides={"model": str(model)}, environ={})
+    runtime = ModelRuntime(model, providers=("CPUExecutionProvider",))
+    segments = real_segments(Path(args.recording), args.segments)
+    bodies = [orjson.dumps(s) for s in segments]
+    wire = [pb2.ScoreRequest(segments=[dict_to_segment(pb2, s)]).SerializeToString() for s in segments]
+
+    async def build() -> ScoringCore:
+        return ScoringCore(cfg, runtime, Metrics())
+
+    core = asyncio.run(build())
+    scorer = RiskScorer(core)
+    stages: dict[str, float] = {}
+
+    def timed(name: str, fn, *a):
+        t0 = time.perf_counter()
+        out = fn(*a)
+        stages[name] = stages.get(name, 0.0) + time.perf_counter() - t0
+        return out
+
+    def http_one(body: bytes) -> bytes:
+        payload = timed("http: orjson.loads", orjson.loads, body)
+        prepared = timed("http: validate + convert", lambda: [core.prepare(payload)])
+        results = timed(MODEL_STAGE, runtime.score, [p[0] for p in prepared], core.top_k)
+        out = timed("http: result_json", lambda: [core.result_json(ScoredSegment(r, 0, 0)) for r in results])
+        return timed("http: orjson.dumps", dump_json, out[0])
+
+    def grpc_one(raw: bytes) -> bytes:
+        req = timed("grpc: ParseFromString", pb2.ScoreRequest.FromString, raw)
+        prepared = timed("grpc: validate + convert", lambda: [scorer._prepare(m, 0) for m in req.segments])
+        results = timed(MODEL_STAGE, runtime.score, [p[0] for p in prepared], core.top_k)
+        resp = timed(
+            "grpc: scored_to_result",
+            lambda: pb2.ScoreResponse(
+                results=[scored_to_result(pb2, ScoredSegment(r, 0.0, 0.0), runtime.version) for r in results]
+            ),
+        )
+        return timed("grpc: SerializeToString", resp.SerializeToString)
+
+    for b, w in zip(bodies[:4], wire[:4], strict=True):  # warm the shapes used
+        http_one(b)
+        grpc_one(w)
+    try:
+        from pyinstrument import Profiler
+    except ImportError:
+        Profiler = None  # noqa: N806
+        print("pyinstrument not installed: stage times only")
+    if Profiler is not None:
+        prof = Profiler(interval=0.0005)
+        prof.start()
+        for _ in range(args.rounds):
+            for b, w in zip(bodies, wire, strict=True):
+                http_one(b)
+                grpc_one(w)
+        prof.stop()
+        print(prof.output_text(unicode=False, color=False, show_all=False, timeline=False))
+        if args.html:
+            Path(args.html).write_text(prof.output_html())
+    stages.clear()
+    n = 0
+    for _ in range(args.rounds):
+        for b, w in zip(bodies, wire, strict=True):
+            http_one(b)
+            grpc_one(w)
+            n += 1
+    print(f"mean ms per segment over {n} segments per protocol ({model.name}):")
+    for name, s in sorted(stages.items()):
+        share = 2 if name.startswith("model") else 1  # the model stage ran for both protocols
+        print(f"  {name:40s} {1000 * s / (n * share):7.2f}")
+
+
+if __name__ == "__main__":
+    main()
