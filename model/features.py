@@ -131,6 +131,15 @@ class Segment:
 
 
 @dataclasses.dataclass
+class ValidatedSegment(Segment):
+    """A Segment already checked and normalised (what `validate_segment` returns): float64 (N, H)
+    arrays left-padded to H, zeros where not valid, canonical agent types, float64 (P, 2) polyline
+    points. `build_features` takes it as it is instead of validating a second time. Only
+    `validate_segment` and validators enforcing at least its rules (the service's request
+    validation, `service.validate`) create one; do not modify one after it was made."""
+
+
+@dataclasses.dataclass
 class SceneFrame:
     """How one segment's rows map back to the input: needed to decode the network's outputs."""
 
@@ -312,9 +321,10 @@ def _coordinates_ok(points: np.ndarray, cfg: FeatureConfig) -> bool:
     return bool(np.isfinite(points).all()) and not np.abs(points).max() > cfg.max_coordinate_m
 
 
-def validate_segment(segment: Segment, cfg: FeatureConfig) -> Segment:
+def validate_segment(segment: Segment, cfg: FeatureConfig) -> ValidatedSegment:
     """Check a segment and return a normalised copy (float64/bool arrays, canonical agent types,
-    histories shorter than H left-padded as unobserved). Raises ValueError naming the field."""
+    histories shorter than H left-padded as unobserved), typed ValidatedSegment so that
+    `build_features` does not check it again. Raises ValueError naming the field."""
     sid = getattr(segment, "id", "?")
 
     def fail(field: str, why: str) -> ValueError:
@@ -416,7 +426,7 @@ def validate_segment(segment: Segment, cfg: FeatureConfig) -> Segment:
             )
         polylines.append(Polyline(pl.type, pts))
     check_coordinates()
-    return Segment(
+    return ValidatedSegment(
         id=segment.id,
         dt=dt,
         agent_ids=ids,
@@ -516,6 +526,9 @@ def build_features(
 ) -> tuple[FeatureBatch, list[SceneFrame]]:
     """Validate segments and turn them into padded float32 / bool network inputs.
 
+    A `ValidatedSegment` (from `validate_segment` or the service's validator) is used as it is;
+    any other Segment is validated first (ValueError naming the field).
+
     Pads agents to `n_agents` and polylines to `n_polylines` (bucket sizes), or to the batch
     maximum (at least 1) when None. Agent rows keep each segment's agent order.
     """
@@ -523,7 +536,8 @@ def build_features(
         raise ValueError("build_features: no segments")
     per, frames = [], []
     for seg in segments:
-        a, f = _segment_arrays(validate_segment(seg, cfg), cfg)
+        checked = seg if isinstance(seg, ValidatedSegment) else validate_segment(seg, cfg)
+        a, f = _segment_arrays(checked, cfg)
         per.append(a)
         frames.append(f)
     need_n = max(1, max(f.num_agents for f in frames))

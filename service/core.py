@@ -10,6 +10,7 @@ import asyncio
 import dataclasses
 import json
 import logging
+import math
 import re
 import time
 from pathlib import Path
@@ -18,12 +19,13 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from model.features import Polyline, Segment, scene_origin, validate_segment
+from model.features import POLYLINE_TYPES, Polyline, Segment, scene_origin, validate_segment
 from service.batcher import Batcher, BatchPolicy, ComputeFailed, DeadlineExceeded, Draining, QueueFull
 from service.config import ServiceConfig
 from service.metrics import Metrics
 from service.runtime import ModelRuntime
 from service.schemas import InputLimits, Schemas, build_schemas, error_list
+from service.validate import FastValidator
 
 log = logging.getLogger("riskscreen.service")
 
@@ -56,15 +58,21 @@ class InputError(Exception):
 
 
 class MapIndex:
-    """Maps loaded at start, with polyline bounding boxes so a segment's crop is a vector test."""
+    """A map loaded at start, indexed once: polyline bounding boxes (so a segment's crop is one
+    vector test), and whether its types and coordinates pass the segment rules (so the fast
+    validator need not check the map's polylines per request)."""
 
     def __init__(self, polylines: list[Polyline]) -> None:
         self.polylines = polylines
         if polylines:
             self.lo = np.array([np.asarray(p.points).min(axis=0) for p in polylines])
             self.hi = np.array([np.asarray(p.points).max(axis=0) for p in polylines])
+            both = np.concatenate([self.lo, self.hi])
+            self.max_abs = float(np.abs(both).max()) if np.isfinite(both).all() else math.inf
         else:
             self.lo = self.hi = np.zeros((0, 2))
+            self.max_abs = 0.0
+        self.types_ok = all(p.type in POLYLINE_TYPES for p in polylines)
 
     def near(self, center: np.ndarray, radius: float) -> list[Polyline]:
         nearest = np.clip(center[None, :], self.lo, self.hi)
@@ -128,6 +136,7 @@ class ScoringCore:
             max_payload_bytes=cfg.max_payload_bytes,
         )
         self.schemas: Schemas = build_schemas(self.limits)
+        self.validator = FastValidator(self.limits, self.maps, fc.map_radius_m)
         self.top_k = cfg.top_k
         self.batcher = Batcher(
             lambda segs: runtime.score(segs, self.top_k),
@@ -161,6 +170,47 @@ class ScoringCore:
                     e["loc"] = list(prefix) + list(e["loc"])
                     e["field"] = format_loc(e["loc"])
             raise InputError(errors) from None
+
+    def prepare(self, payload: Any, field_prefix: str = "") -> tuple[Segment, int]:
+        """One JSON segment (a dict) -> (ValidatedSegment, number of agents); InputError if bad.
+
+        The fast validator (service/validate.py) takes what it can accept; anything else goes
+        through the reference path (pydantic, then validate_segment), which names the error."""
+        seg = self.validator.from_json(payload)
+        if seg is not None:
+            return seg, seg.num_agents
+        return self.to_segment(self.parse(payload)[0], field_prefix)
+
+    def prepare_request(self, payload: Any) -> list[tuple[Segment, int]]:
+        """A POST /score body (one segment or a list) -> [(ValidatedSegment, agents)]; InputError.
+
+        All fast or all reference path, so a bad list gets the reference path's full error list."""
+        items = payload if isinstance(payload, list) else [payload]
+        if 1 <= len(items) <= self.limits.max_segments_per_request:
+            fast = []
+            for item in items:
+                seg = self.validator.from_json(item)
+                if seg is None:
+                    break
+                fast.append((seg, seg.num_agents))
+            else:
+                return fast
+        parsed = self.parse(payload)
+        prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
+        return [self.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
+
+    def prepare_message(self, message: Any, index: int | None = None) -> tuple[Segment, int]:
+        """A riskscreen.v1.Segment message -> (ValidatedSegment, agents); InputError naming the
+        field (prefixed `segments[index].` inside a unary request)."""
+        seg = self.validator.from_proto(message)
+        if seg is not None:
+            return seg, seg.num_agents
+        from service.convert import segment_to_dict
+
+        prefix = f"segments[{index}]." if index is not None else ""
+        loc = ("segments", index) if index is not None else ()
+        parsed = self.parse(segment_to_dict(message, prefix), prefix=loc)[0]
+        return self.to_segment(parsed, prefix)
 
     def to_segment(self, seg: Any, field_prefix: str = "") -> tuple[Segment, int]:
         """A validated pydantic segment -> (normalised model Segment, number of agents)."""

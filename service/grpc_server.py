@@ -15,7 +15,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service import grpc_stubs
-from service.convert import error_result, scored_to_result, segment_to_dict
+from service.convert import error_result, scored_to_result
 from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, QueueFull, ScoringCore
 from service.logs import log_request
 
@@ -52,10 +52,7 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         self.core = core
 
     def _prepare(self, message: Any, index: int | None) -> tuple[Any, int]:
-        prefix = f"segments[{index}]." if index is not None else ""
-        loc = ("segments", index) if index is not None else ()
-        parsed = self.core.parse(segment_to_dict(message, prefix), prefix=loc)[0]
-        return self.core.to_segment(parsed, prefix)
+        return self.core.prepare_message(message, index)
 
     async def Score(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         rid = _request_id(context)

@@ -172,9 +172,7 @@ def create_app(core: ScoringCore) -> FastAPI:
             except (ValueError, UnicodeDecodeError) as exc:
                 raise InputError.one("body", f"not valid JSON: {exc}", "json_invalid") from None
             timeout = _timeout_s(request)
-            parsed = core.parse(payload)
-            prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
-            prepared = [core.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
+            prepared = core.prepare_request(payload)
             request.state.segments = len(prepared)
             scored = await core.score(prepared, core.deadline_from_timeout(timeout))
         except PayloadTooLarge as exc:
