@@ -1,12 +1,18 @@
-"""Dynamic batcher: one bounded asyncio queue in front of one model, computed in a worker thread.
+"""Dynamic batcher: one bounded queue in front of one model, computed in a worker thread.
 
 Each accepted segment is a Job with a future that is always resolved: with its result, or with
-one of the errors below. A batch is cut when it holds max_batch_segments segments, when the next
-segment would push it past max_batch_agents, or max_queue_delay_ms after its first segment was
-queued; then it is trimmed to the largest allowed batch size (the runtime's batch buckets), the
-rest going first into the next batch, so batches are never padded with copies. Jobs whose
-deadline passed while queued are answered DeadlineExceeded without being computed. `close()`
-stops new work; the worker still answers everything already queued.
+one of the errors below. Queued jobs wait in one group per agent bucket (the padded agent count
+the runtime will give them), so a batch holds segments of one bucket and is never padded to its
+largest segment. The next batch comes from the group whose head job is the oldest (FIFO across
+groups); it is cut at max_batch_segments segments, or when its estimated cost, the agent rows the
+network computes (segments x padded agents), would pass max_batch_agents, then trimmed to the
+largest allowed batch size (the runtime's batch buckets; the rest stay first in line), so batches
+are never padded with copies either. An idle model waits up to max_queue_delay_ms after a
+batch's first segment for more, but only while arrivals come faster than that (an estimate of the
+gap between requests), so a lone client is never delayed; work that queued while the model was
+busy is taken at once. Padded rows are counted (`riskscreen_batch_padded_agent_rows`) beside the
+real agents. Jobs whose deadline passed while queued are answered DeadlineExceeded without being
+computed. `close()` stops new work; the worker still answers everything already queued.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ QUEUED, RUNNING, DONE, ABANDONED = "queued", "running", "done", "abandoned"
 class Job:
     segment: Segment
     agents: int
+    bucket: int  # padded agent count (the group it waits in)
     enqueued: float  # time.perf_counter()
     deadline: float  # time.perf_counter() after which it is not worth computing
     future: asyncio.Future
@@ -61,6 +68,18 @@ class BatchPolicy:
     max_queue_delay_s: float
     max_queue_segments: int
     batch_sizes: tuple[int, ...] = ()  # allowed batch sizes (the runtime's buckets); () = any size
+    agent_buckets: tuple[int, ...] = ()  # padded agent counts (the runtime's buckets); () = unpadded
+
+    def bucket(self, agents: int) -> int:
+        """The padded agent count of a segment with `agents` agents."""
+        return next((b for b in self.agent_buckets if b >= agents), agents)
+
+    def batch_rows(self, segments: int) -> int:
+        """Padded batch size of a batch of `segments` (what the runtime pads it to)."""
+        return next((b for b in self.batch_sizes if b >= segments), segments)
+
+
+GAP_SMOOTHING = 0.2  # weight of the newest gap in the estimate of the time between requests
 
 
 ComputeFn = Callable[[Sequence[Segment]], list[dict[str, Any]]]
@@ -73,9 +92,10 @@ class Batcher:
         self._compute = compute
         self.policy = policy
         self.metrics = metrics
-        self._queue: asyncio.Queue[Job] = asyncio.Queue()
+        self._groups: dict[int, collections.deque[Job]] = {}  # agent bucket -> queued jobs, oldest first
         self._arrived = asyncio.Event()
-        self._holdover: collections.deque[Job] = collections.deque()  # jobs first in line, before the queue
+        self._last_submit: float | None = None
+        self._gap_s = 0.0  # smoothed time between requests (0 until measured: wait for company)
         self._depth = 0  # accepted, not yet computing (queue + holdover + batch being collected)
         self._closed = False
         self._executor = concurrent.futures.ThreadPoolExecutor(
@@ -111,9 +131,13 @@ class Batcher:
             )
         loop = asyncio.get_running_loop()
         now = time.perf_counter()
-        jobs = [Job(seg, n, now, deadline, loop.create_future()) for seg, n in segments]
+        if self._last_submit is not None:
+            self._gap_s += GAP_SMOOTHING * ((now - self._last_submit) - self._gap_s)
+        self._last_submit = now
+        bucket = self.policy.bucket
+        jobs = [Job(seg, n, bucket(n), now, deadline, loop.create_future()) for seg, n in segments]
         for job in jobs:
-            self._queue.put_nowait(job)
+            self._groups.setdefault(job.bucket, collections.deque()).append(job)
         self._depth += len(jobs)
         self.metrics.queue_depth.set(self._depth)
         self._arrived.set()
@@ -165,59 +189,74 @@ class Batcher:
             self._executor.shutdown(wait=False, cancel_futures=True)
 
     def _fail_all_queued(self, exc: Exception) -> None:
-        pending = list(self._holdover)
-        self._holdover.clear()
-        while not self._queue.empty():
-            pending.append(self._queue.get_nowait())
+        pending = [job for group in self._groups.values() for job in group]
+        self._groups.clear()
         for job in pending:
             if job.state == QUEUED and not job.future.done():
                 job.future.set_exception(exc)
         self._depth = 0
         self.metrics.queue_depth.set(0)
 
-    async def _next_job(self, until: float | None) -> Job | None:
-        """The next queued job; None when `until` (perf_counter) passes, or when closed and empty."""
-        while True:
-            if self._holdover:
-                return self._holdover.popleft()
-            try:
-                return self._queue.get_nowait()
-            except asyncio.QueueEmpty:
-                pass
-            if self._closed and until is None:
-                return None
-            self._arrived.clear()
-            timeout = None if until is None else until - time.perf_counter()
-            if timeout is not None and timeout <= 0:
-                return None
-            try:
-                await asyncio.wait_for(self._arrived.wait(), timeout)
-            except TimeoutError:
-                return None
-            if self._closed and until is not None and self._queue.empty():
-                return None  # closing: run what we have without waiting out the delay
+    def _discard_dead_heads(self, now: float) -> None:
+        """Drop abandoned jobs and answer expired ones at the head of every group (never computed)."""
+        for key in list(self._groups):
+            group = self._groups[key]
+            while group and (group[0].state != QUEUED or now >= group[0].deadline):
+                job = group.popleft()
+                self._depth -= 1
+                if job.state == QUEUED:  # expired before anyone waited on it
+                    job.state = DONE
+                    self.metrics.rejections.labels("deadline").inc()
+                    job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
+            if not group:
+                del self._groups[key]
+        self.metrics.queue_depth.set(self._depth)
+
+    def _oldest_group(self) -> collections.deque[Job] | None:
+        self._discard_dead_heads(time.perf_counter())
+        if not self._groups:
+            return None
+        return min(self._groups.values(), key=lambda g: g[0].enqueued)
+
+    def _cap(self, group: collections.deque[Job]) -> int:
+        """Most jobs of `group` one batch may hold: max_batch_segments, and the estimated cost
+        (agent rows = segments x the group's padded agents) within max_batch_agents."""
+        p = self.policy
+        return max(1, min(p.max_batch_segments, p.max_batch_agents // max(1, group[0].bucket)))
 
     async def _collect(self) -> list[Job] | None:
-        first = await self._next_job(None)
-        if first is None:
-            return None
-        batch, agents = [first], first.agents
-        until = first.enqueued + self.policy.max_queue_delay_s
-        while len(batch) < self.policy.max_batch_segments:
-            job = await self._next_job(until)
-            if job is None:
+        """The next batch (jobs of one agent bucket); None when closed and nothing is queued."""
+        p = self.policy
+        while True:
+            group = self._oldest_group()
+            if group is not None:
                 break
-            if agents + job.agents > self.policy.max_batch_agents:
-                self._holdover.append(job)  # first in line for the next batch
+            if self._closed:
+                return None
+            self._arrived.clear()
+            await self._arrived.wait()
+        until = group[0].enqueued + p.max_queue_delay_s
+        # the model is idle here: wait for company only while more is likely to come in time
+        while not self._closed and len(group) < self._cap(group):
+            left = until - time.perf_counter()
+            if left <= 0 or self._gap_s > left:
                 break
-            batch.append(job)
-            agents += job.agents
-        sizes = self.policy.batch_sizes
-        if sizes and len(batch) not in sizes:
-            # cut to the largest allowed size instead of padding; the rest goes first next time
-            keep = max((s for s in sizes if s <= len(batch)), default=len(batch))
-            self._holdover.extendleft(reversed(batch[keep:]))
-            batch = batch[:keep]
+            self._arrived.clear()
+            try:
+                await asyncio.wait_for(self._arrived.wait(), left)
+            except TimeoutError:
+                break
+            group = self._oldest_group() or group
+        group = self._oldest_group()
+        if group is None:  # everything expired or was abandoned while waiting
+            return []
+        take = min(len(group), self._cap(group))
+        sizes = p.batch_sizes
+        if sizes and take not in sizes:
+            take = max((s for s in sizes if s <= take), default=take)  # cut, never pad with copies
+        batch = [group.popleft() for _ in range(take)]
+        if not group:
+            self._groups = {k: g for k, g in self._groups.items() if g}
         return batch
 
     async def _run(self) -> None:
@@ -259,7 +298,11 @@ class Batcher:
             self.segments_computed += len(live)
             self.metrics.compute_seconds.observe(compute_s)
             self.metrics.batch_segments.observe(len(live))
-            self.metrics.batch_agents.observe(sum(j.agents for j in live))
+            real = sum(j.agents for j in live)
+            self.metrics.batch_agents.observe(real)
+            rows = self.policy.batch_rows(len(live)) * max(j.bucket for j in live)
+            self.metrics.batch_agent_rows.labels("real").inc(real)
+            self.metrics.batch_agent_rows.labels("padding").inc(rows - real)
             self.metrics.segments_scored.inc(len(live))
             for job, res in zip(live, results, strict=True):
                 job.state = DONE

@@ -42,7 +42,9 @@ class ServiceConfig:
     http_port: int = _knob(8000, "HTTP port (0 = pick a free one)")
     grpc_port: int = _knob(50051, "gRPC port (0 = pick a free one)")
     max_batch_segments: int = _knob(64, "most segments in one model call")
-    max_batch_agents: int = _knob(1024, "most real agents (summed over segments) in one model call")
+    max_batch_agents: int = _knob(
+        1024, "most agent rows (segments x padded agents, a batch's estimated cost) in one model call"
+    )
     max_queue_delay_ms: float = _knob(2.0, "ms the batcher waits after the first queued segment for more")
     max_queue_segments: int = _knob(1024, "bounded queue: segments waiting beyond this are refused (503)")
     default_deadline_ms: float = _knob(

@@ -146,6 +146,7 @@ class ScoringCore:
                 cfg.max_queue_delay_ms / 1000.0,
                 cfg.max_queue_segments,
                 batch_sizes=runtime.buckets.batch,
+                agent_buckets=runtime.buckets.agents,
             ),
             metrics,
         )

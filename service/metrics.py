@@ -77,6 +77,13 @@ class Metrics:
             ["reason"],
             registry=r,
         )
+        self.batch_agent_rows = Counter(
+            "riskscreen_batch_agent_rows",
+            "Agent rows the network computed, by kind: real agents, or padding (batch rows x padded agents"
+            " - real agents); padding / (real + padding) is the padding waste",
+            ["kind"],
+            registry=r,
+        )
         self.queue_depth = Gauge("riskscreen_queue_depth", "Segments waiting in the queue", registry=r)
         self.ready = Gauge("riskscreen_ready", "1 when the server accepts work", registry=r)
         self.segments_scored = Counter(
