@@ -304,6 +304,7 @@ class Batcher:
             self.metrics.batch_agent_rows.labels("real").inc(real)
             self.metrics.batch_agent_rows.labels("padding").inc(rows - real)
             self.metrics.segments_scored.inc(len(live))
+            self.metrics.worker_segments.inc(len(live))
             for job, res in zip(live, results, strict=True):
                 job.state = DONE
                 job.compute_s = compute_s

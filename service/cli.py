@@ -43,13 +43,15 @@ def _serve(**values: Any) -> None:
     from service.server import run
 
     try:
-        run(cfg)
+        code = run(cfg)
     except ModelLoadError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     except (OSError, FileNotFoundError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    if code:
+        raise typer.Exit(code)
 
 
 def _build_serve_command():

@@ -41,6 +41,10 @@ class ServiceConfig:
     host: str = _knob("127.0.0.1", "address both servers bind (0.0.0.0 in the container)")
     http_port: int = _knob(8000, "HTTP port (0 = pick a free one)")
     grpc_port: int = _knob(50051, "gRPC port (0 = pick a free one)")
+    workers: int = _knob(
+        1, "server processes sharing both ports (SO_REUSEPORT), each with its own model session; "
+        "/metrics sums over them"
+    )
     max_batch_segments: int = _knob(64, "most segments in one model call")
     max_batch_agents: int = _knob(
         1024, "most agent rows (segments x padded agents, a batch's estimated cost) in one model call"
@@ -81,6 +85,7 @@ class ServiceConfig:
 
     def __post_init__(self) -> None:
         positive = (
+            "workers",
             "max_batch_segments",
             "max_batch_agents",
             "max_queue_segments",

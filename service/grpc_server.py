@@ -161,12 +161,15 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
             )
 
 
-def create_grpc_server(core: ScoringCore, host: str, port: int) -> tuple[grpc.aio.Server, int, Any]:
-    """(server, bound port, health servicer); call `await server.start()` on the serving loop."""
+def create_grpc_server(
+    core: ScoringCore, host: str, port: int, reuse_port: bool = False
+) -> tuple[grpc.aio.Server, int, Any]:
+    """(server, bound port, health servicer); call `await server.start()` on the serving loop.
+    `reuse_port`: SO_REUSEPORT, for --workers processes sharing the port."""
     options = [
         ("grpc.max_receive_message_length", core.cfg.max_payload_bytes),
         ("grpc.max_send_message_length", max(core.cfg.max_payload_bytes, 64 * 1024 * 1024)),
-        ("grpc.so_reuseport", 0),
+        ("grpc.so_reuseport", 1 if reuse_port else 0),
     ]
     server = grpc.aio.server(options=options)
     pb2_grpc.add_RiskScorerServicer_to_server(RiskScorer(core), server)

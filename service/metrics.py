@@ -1,6 +1,12 @@
-"""Prometheus metrics of one server instance (own registry, so several servers can share a process)."""
+"""Prometheus metrics of one server instance (own registry, so several servers can share a process).
+
+With `--workers N` (PROMETHEUS_MULTIPROC_DIR set by the supervisor before the workers start),
+prometheus_client keeps every value in files of that folder and `render` reports the sum over
+all workers (gauges: as each one's multiprocess_mode says)."""
 
 from __future__ import annotations
+
+import os
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
@@ -84,8 +90,19 @@ class Metrics:
             ["kind"],
             registry=r,
         )
-        self.queue_depth = Gauge("riskscreen_queue_depth", "Segments waiting in the queue", registry=r)
-        self.ready = Gauge("riskscreen_ready", "1 when the server accepts work", registry=r)
+        self.queue_depth = Gauge(
+            "riskscreen_queue_depth", "Segments waiting in the queue", registry=r, multiprocess_mode="livesum"
+        )
+        self.ready = Gauge(
+            "riskscreen_ready", "1 when the server accepts work (every worker)", registry=r,
+            multiprocess_mode="livemin",
+        )
+        self.worker_segments = Gauge(
+            "riskscreen_worker_segments_scored",
+            "Segments this process ran through the model (with --workers: one series per worker pid)",
+            registry=r,
+            multiprocess_mode="all",
+        )
         self.segments_scored = Counter(
             "riskscreen_segments_scored", "Segments run through the model", registry=r
         )
@@ -96,9 +113,23 @@ class Metrics:
             ["outcome"],
             registry=r,
         )
-        self.sink_queue_depth = Gauge("riskscreen_sink_queue_depth", "Results queued for it", registry=r)
-        self.sink_spool_rows = Gauge("riskscreen_sink_spool_rows", "Results in the sink's spool", registry=r)
-        self.sink_up = Gauge("riskscreen_sink_database_up", "1 while its database answers", registry=r)
+        self.sink_queue_depth = Gauge(
+            "riskscreen_sink_queue_depth", "Results queued for it", registry=r, multiprocess_mode="livesum"
+        )
+        self.sink_spool_rows = Gauge(
+            "riskscreen_sink_spool_rows", "Results in the sink's spool", registry=r,
+            multiprocess_mode="livemax",
+        )
+        self.sink_up = Gauge(
+            "riskscreen_sink_database_up", "1 while its database answers", registry=r,
+            multiprocess_mode="livemin",
+        )
 
     def render(self) -> bytes:
+        if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):  # --workers: the sum over all processes
+            from prometheus_client import multiprocess
+
+            registry = CollectorRegistry()
+            multiprocess.MultiProcessCollector(registry)
+            return generate_latest(registry)
         return generate_latest(self.registry)

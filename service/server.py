@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import os
 import signal
 import socket
 import threading
@@ -46,9 +47,13 @@ class Running:
     done: asyncio.Event
 
 
-def _bind(host: str, port: int) -> socket.socket:
+def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
+    """The HTTP listening socket; with `reuse_port` (a --workers worker) SO_REUSEPORT, so that
+    every worker has its own socket on the same port and the kernel spreads connections."""
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if reuse_port:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     try:
         sock.bind((host, port))
     except OSError as exc:
@@ -59,8 +64,17 @@ def _bind(host: str, port: int) -> socket.socket:
     return sock
 
 
-async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: bool = True) -> None:
-    """Run until stopped (signal or `Running.stop.set()`); `on_started(Running)` once ports are bound."""
+async def serve(
+    cfg: ServiceConfig,
+    on_started: Any = None,
+    install_signals: bool = True,
+    reuse_port: bool = False,
+    worker: int | None = None,
+) -> None:
+    """Run until stopped (signal or `Running.stop.set()`); `on_started(Running)` once ports are bound.
+
+    `reuse_port` and `worker` (its index, logged with its pid): one of `--workers N` processes
+    sharing the ports (service/workers.py)."""
     from service.core import ScoringCore, load_maps
     from service.grpc_server import create_grpc_server, set_serving
     from service.http_app import create_app
@@ -86,7 +100,8 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
     core.batcher.start()
     metrics.ready.set(0)
 
-    http_sock = _bind(cfg.host, cfg.http_port)
+    ident = {} if worker is None else {"worker": worker, "pid": os.getpid()}
+    http_sock = _bind(cfg.host, cfg.http_port, reuse_port)
     http_port = http_sock.getsockname()[1]
     ucfg = uvicorn.Config(
         create_app(core),
@@ -97,7 +112,9 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
         log_level="warning",
     )
     http = _Uvicorn(ucfg)
-    grpc_server, grpc_port, health_servicer = create_grpc_server(core, cfg.host, cfg.grpc_port)
+    grpc_server, grpc_port, health_servicer = create_grpc_server(
+        core, cfg.host, cfg.grpc_port, reuse_port=reuse_port
+    )
     await set_serving(health_servicer, False)
     await grpc_server.start()
     http_task = loop.create_task(http.serve(sockets=[http_sock]), name="riskscreen-http")
@@ -109,7 +126,9 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
             loop.add_signal_handler(sig, stop.set)
     while not http.started and not http_task.done():
         await asyncio.sleep(STOP_POLL_S)
-    log_event("listening", host=cfg.host, http_port=http_port, grpc_port=grpc_port, **runtime.describe())
+    log_event(
+        "listening", host=cfg.host, http_port=http_port, grpc_port=grpc_port, **ident, **runtime.describe()
+    )
     if on_started is not None:
         on_started(running)
 
@@ -123,7 +142,7 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
             core.ready = True
             metrics.ready.set(1)
             await set_serving(health_servicer, True)
-            log_event("ready", provider=runtime.provider, modes=runtime.num_modes)
+            log_event("ready", provider=runtime.provider, modes=runtime.num_modes, **ident)
         await stop.wait()
     finally:
         await _drain(cfg, core, http, http_task, grpc_server, health_servicer)
@@ -246,7 +265,12 @@ async def _as_coro(fn: Any, *args: Any) -> Any:
     return fn(*args)
 
 
-def run(cfg: ServiceConfig) -> None:
-    """Blocking entry point of `riskscreen serve`."""
+def run(cfg: ServiceConfig) -> int:
+    """Blocking entry point of `riskscreen serve`; the exit code (with --workers: the supervisor's)."""
     configure_logging(cfg.log_level)
+    if cfg.workers > 1:
+        from service.workers import supervise
+
+        return supervise(cfg)
     asyncio.run(serve(cfg))
+    return 0
