@@ -87,9 +87,11 @@ def scored_to_result(pb2: Any, scored: ScoredSegment, model_version: str) -> Any
     for a in r["agents"]:
         ar = out.agents.add(id=a["id"], valid=bool(a["valid"]))
         ar.risk.extend(np.asarray(a["risk"], dtype=np.float64).tolist())
-        for p, tr in zip(a["probabilities"], a["trajectories"], strict=True):
-            tr = np.asarray(tr, dtype=np.float64)
-            ar.trajectories.add(probability=float(p), x=tr[:, 0].tolist(), y=tr[:, 1].tolist())
+        tr = np.asarray(a["trajectories"], dtype=np.float64)  # (k, F, 2): one conversion per agent
+        xs, ys = tr[..., 0].tolist(), tr[..., 1].tolist()
+        probs = np.asarray(a["probabilities"], dtype=np.float64).tolist()
+        for p, x, y in zip(probs, xs, ys, strict=True):
+            ar.trajectories.add(probability=p, x=x, y=y)
     return out
 
 

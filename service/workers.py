@@ -68,7 +68,10 @@ def supervise(cfg: ServiceConfig) -> int:
     reserved = [reserve_port(cfg.host, cfg.http_port), reserve_port(cfg.host, cfg.grpc_port)]
     http_port, grpc_port = (s.getsockname()[1] for s in reserved)
     metrics_dir = tempfile.mkdtemp(prefix="riskscreen-metrics-")
-    worker_cfg = dataclasses.replace(cfg, http_port=http_port, grpc_port=grpc_port, workers=1)
+    threads = cfg.intra_op_threads or max(1, (os.cpu_count() or 1) // n)  # split the cores
+    worker_cfg = dataclasses.replace(
+        cfg, http_port=http_port, grpc_port=grpc_port, workers=1, intra_op_threads=threads
+    )
     env = dict(os.environ)
     env[MULTIPROC_ENV] = metrics_dir
     env[CONFIG_ENV] = config_to_env(worker_cfg)
