@@ -1,20 +1,30 @@
-"""Load benchmark of the scoring service on loopback: HTTP and gRPC, batching on vs off, vs onnxruntime.
+"""Load benchmark of the scoring service on loopback: HTTP and gRPC, batching on vs off, 1 vs 2
+workers, against onnxruntime alone and the in-process pipeline measured in the same run.
 
     python bench/bench_service.py                       # bundled model (or a tiny export), real segments
-    python bench/bench_service.py --quick               # fewer requests, one repeat
+    python bench/bench_service.py --model .cache/bench/tiny.onnx   # the tiny test network
+    python bench/bench_service.py --quick               # fewer requests, one repeat (a smoke run)
 
-For each protocol, batching setting and concurrency (closed loop: each of C workers sends one
-segment per request and waits for the answer), it reports throughput (segments/s), client-side
-p50/p99 latency and the mean batch the server formed (from its /metrics). The ceiling is
-onnxruntime called directly in this process on the same segments, in batches of that mean size,
-padded to the server's buckets (features prebuilt, so only session.run is timed), measured right
-after each run so both see the same machine load; overhead % = 1 - service throughput / ceiling.
-A second reference is the whole in-process pipeline on the same batches (model.features +
-onnxruntime + decode_outputs, what the worker thread runs), so the last column is what
-HTTP/gRPC, validation and queueing cost (negative where the server's two threads, event loop and
-model worker, overlap work that the serial in-process loop does in turn). Figures are medians of
---repeats runs. The server runs as a separate process (`python -m service serve`); only loopback
-addresses are used, and every level is bounded in requests and seconds.
+For each protocol, batching setting and concurrency (closed loop: each of C clients sends one
+segment per request and waits for the answer) it reports throughput (segments/s), client-side
+p50/p99 latency, the mean batch the server formed and its padding waste (padded agent rows /
+all rows computed, from its /metrics), and the server's CPU time per segment (utime + stime of
+the server processes from /proc, all threads). References, measured right after each run on the
+same segments in batches of that run's mean size padded to the server's buckets, so that each
+ratio compares figures taken under the same machine load:
+
+- ceiling: onnxruntime alone on prebuilt features (segments/s, and its CPU ms per segment);
+- pipeline: the whole in-process path of the model thread (model.features + onnxruntime +
+  decode_outputs).
+
+Serving overhead per segment = server CPU ms per segment - onnxruntime's CPU ms per segment:
+everything but the network and the network itself (HTTP/gRPC framework, JSON/protobuf,
+validation, queueing, features, decoding; the kernel's loopback work for the server's sockets is
+in its stime too). Also printed: batching on / off per concurrency, p50/p99 at half the peak
+load (an open loop at half the best closed-loop throughput of that protocol), and 1 vs 2
+workers (`--workers 2`, batching on). Figures are medians of --repeats runs. The servers run as
+separate processes (`python -m service serve`); only loopback addresses are used, and every level
+is bounded in requests and seconds.
 """
 
 from __future__ import annotations
@@ -69,11 +79,13 @@ def pick_model(path: str | None) -> Path:
 
 
 class Server:
-    """`python -m service serve` with JSON logs in a temp file (ports read from its 'listening' line)."""
+    """`python -m service serve` with JSON logs in a temp file (ports from its 'listening' or, with
+    --workers, 'supervisor' line; ready once every worker logged 'ready')."""
 
-    def __init__(self, model: Path, extra: list[str]) -> None:
+    def __init__(self, model: Path, extra: list[str], workers: int = 1) -> None:
         self.log = tempfile.NamedTemporaryFile("w+", suffix=".log", delete=False)  # noqa: SIM115 - lives with the server
         env = dict(os.environ, PYTHONPATH=str(REPO))
+        self.workers = workers
         self.proc = subprocess.Popen(
             [
                 sys.executable,
@@ -86,6 +98,8 @@ class Server:
                 "0",
                 "--grpc-port",
                 "0",
+                "--workers",
+                str(workers),
                 *extra,
             ],
             cwd=REPO,
@@ -94,11 +108,12 @@ class Server:
             stderr=subprocess.STDOUT,
         )
         self.http_port = self.grpc_port = 0
+        self.pids = [self.proc.pid]
 
     def wait_ready(self, timeout_s: float = 600.0) -> Server:
         end = time.monotonic() + timeout_s
-        ready = False
-        while time.monotonic() < end and not ready:
+        ready: set[Any] = set()
+        while time.monotonic() < end and len(ready) < self.workers:
             if self.proc.poll() is not None:
                 raise RuntimeError("server exited:\n" + Path(self.log.name).read_text()[-3000:])
             for line in Path(self.log.name).read_text().splitlines():
@@ -106,25 +121,45 @@ class Server:
                     rec = json.loads(line)
                 except ValueError:
                     continue
-                if rec.get("event") == "listening":
+                if rec.get("event") == "supervisor":
                     self.http_port, self.grpc_port = rec["http_port"], rec["grpc_port"]
-                ready = ready or rec.get("event") == "ready"
+                    self.pids = rec["pids"]
+                elif rec.get("event") == "listening" and self.workers == 1:
+                    self.http_port, self.grpc_port = rec["http_port"], rec["grpc_port"]
+                if rec.get("event") == "ready":
+                    ready.add(rec.get("pid", 0))
             time.sleep(0.2)
-        if not ready:
+        if len(ready) < self.workers:
             raise TimeoutError("server not ready")
         return self
 
-    def batch_stats(self) -> tuple[float, float]:
-        """(sum, count) of the server's batch-size histogram."""
+    def cpu_seconds(self) -> float:
+        """utime + stime of the serving processes (all their threads), seconds."""
+        total = 0.0
+        tick = os.sysconf("SC_CLK_TCK")
+        for pid in self.pids:
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            total += (int(fields[11]) + int(fields[12])) / tick
+        return total
+
+    def stats(self) -> dict[str, float]:
+        """Counters of the server's /metrics (summed over workers): batch sizes, agent rows."""
         import httpx
 
-        s = c = 0.0
+        out = {"batch_sum": 0.0, "batch_count": 0.0, "rows_real": 0.0, "rows_padding": 0.0}
         for line in httpx.get(f"http://127.0.0.1:{self.http_port}/metrics", timeout=10).text.splitlines():
             if line.startswith("riskscreen_batch_segments_sum"):
-                s = float(line.split()[1])
+                out["batch_sum"] = float(line.split()[1])
             elif line.startswith("riskscreen_batch_segments_count"):
-                c = float(line.split()[1])
-        return s, c
+                out["batch_count"] = float(line.split()[1])
+            elif line.startswith('riskscreen_batch_agent_rows_total{kind="real"}'):
+                out["rows_real"] = float(line.split()[1])
+            elif line.startswith('riskscreen_batch_agent_rows_total{kind="padding"}'):
+                out["rows_padding"] = float(line.split()[1])
+        return out
 
     def stop(self) -> None:
         self.proc.terminate()
@@ -190,66 +225,157 @@ async def _drive(send, payloads: list[Any], concurrency: int, requests: int, max
     return latencies, time.perf_counter() - t0, errors
 
 
-async def run_level(
-    protocol: str, server: Server, segments: list[dict], concurrency: int, requests: int, max_seconds: float
-) -> dict[str, float]:
-    if protocol == "http":
-        bodies = [json.dumps(s).encode() for s in segments]
-        pool: asyncio.Queue[RawHttpConnection] = asyncio.Queue()
-        for _ in range(concurrency):
-            pool.put_nowait(await RawHttpConnection.open("127.0.0.1", server.http_port))
+async def _open_loop(send, payloads: list[Any], rate: float, requests: int, max_seconds: float, cap: int):
+    """Open loop: requests start at Poisson arrivals of `rate` per second (at most `cap` at once)."""
+    rng = np.random.default_rng(0)
+    latencies: list[float] = []
+    errors = 0
+    slots = asyncio.Semaphore(cap)
 
-        async def send(body: bytes) -> None:
-            conn = await pool.get()
+    async def one(i: int) -> None:
+        nonlocal errors
+        t0 = time.perf_counter()
+        try:
+            await send(payloads[i % len(payloads)])
+            latencies.append(time.perf_counter() - t0)
+        except Exception:  # noqa: BLE001 - counted and reported
+            errors += 1
+        finally:
+            slots.release()
+
+    tasks = []
+    start = time.perf_counter()
+    due = start
+    for i in range(requests):
+        due += rng.exponential(1.0 / rate)
+        if due - start > max_seconds:
+            break
+        await asyncio.sleep(max(0.0, due - time.perf_counter()))
+        await slots.acquire()
+        tasks.append(asyncio.ensure_future(one(i)))
+    await asyncio.gather(*tasks)
+    return latencies, time.perf_counter() - start, errors
+
+
+class Client:
+    """One protocol's way to send one segment, over `concurrency` connections (HTTP) or a channel."""
+
+    def __init__(self, protocol: str, server: Server, segments: list[dict]) -> None:
+        self.protocol, self.server = protocol, server
+        if protocol == "http":
+            self.payloads: list[Any] = [json.dumps(s).encode() for s in segments]
+        else:
+            from service.client import pb2
+            from service.convert import dict_to_segment
+
+            self.payloads = [pb2.ScoreRequest(segments=[dict_to_segment(pb2, s)]) for s in segments]
+
+    async def __aenter__(self) -> Client:
+        if self.protocol == "http":
+            self.pool: asyncio.Queue[RawHttpConnection] = asyncio.Queue()
+            self.conns: list[RawHttpConnection] = []
+        else:
+            import grpc
+
+            from service.client import pb2_grpc
+
+            # one channel per client so that, with --workers, connections spread over the workers
+            self.channels: list[Any] = []
+            self.stubs: asyncio.Queue[Any] = asyncio.Queue()
+            self._grpc, self._pb2_grpc = grpc, pb2_grpc
+        return self
+
+    async def connections(self, n: int) -> None:
+        if self.protocol == "http":
+            while len(self.conns) < n:
+                conn = await RawHttpConnection.open("127.0.0.1", self.server.http_port)
+                self.conns.append(conn)
+                self.pool.put_nowait(conn)
+        else:
+            while len(self.channels) < n:
+                ch = self._grpc.aio.insecure_channel(
+                    f"127.0.0.1:{self.server.grpc_port}", options=[("grpc.use_local_subchannel_pool", 1)]
+                )
+                self.channels.append(ch)
+                self.stubs.put_nowait(self._pb2_grpc.RiskScorerStub(ch))
+
+    async def send(self, payload: Any) -> None:
+        if self.protocol == "http":
+            conn = await self.pool.get()
             try:
-                status = await conn.post("/score", body)
+                status = await conn.post("/score", payload)
             finally:
-                pool.put_nowait(conn)
+                self.pool.put_nowait(conn)
             if status != 200:
                 raise RuntimeError(f"HTTP {status}")
+        else:
+            stub = await self.stubs.get()
+            try:
+                await stub.Score(payload, timeout=60)
+            finally:
+                self.stubs.put_nowait(stub)
 
-        await _drive(send, bodies, min(concurrency, 4), 8, 10)  # warm the connections
-        before = server.batch_stats()
-        lat, wall, errors = await _drive(send, bodies, concurrency, requests, max_seconds)
-        while not pool.empty():
-            pool.get_nowait().close()
-    else:
-        import grpc
+    async def __aexit__(self, *exc: Any) -> None:
+        if self.protocol == "http":
+            for c in self.conns:
+                c.close()
+        else:
+            for ch in self.channels:
+                await ch.close()
 
-        from service.client import pb2, pb2_grpc
-        from service.convert import dict_to_segment
 
-        msgs = [pb2.ScoreRequest(segments=[dict_to_segment(pb2, s)]) for s in segments]
-        async with grpc.aio.insecure_channel(f"127.0.0.1:{server.grpc_port}") as channel:
-            stub = pb2_grpc.RiskScorerStub(channel)
-
-            async def send(msg: Any) -> None:
-                await stub.Score(msg, timeout=60)
-
-            await _drive(send, msgs, min(concurrency, 4), 8, 10)
-            before = server.batch_stats()
-            lat, wall, errors = await _drive(send, msgs, concurrency, requests, max_seconds)
-    after = server.batch_stats()
-    batches = after[1] - before[1]
+def _summary(server: Server, before: dict, after: dict, cpu: float, lat: list[float], wall: float,
+             errors: int) -> dict[str, float]:
+    batches = after["batch_count"] - before["batch_count"]
+    segs = after["batch_sum"] - before["batch_sum"]
+    real = after["rows_real"] - before["rows_real"]
+    pad = after["rows_padding"] - before["rows_padding"]
     return {
         "throughput": len(lat) / wall,
         "p50_ms": 1000 * float(np.percentile(lat, 50)) if lat else float("nan"),
         "p99_ms": 1000 * float(np.percentile(lat, 99)) if lat else float("nan"),
-        "mean_batch": (after[0] - before[0]) / batches if batches else float("nan"),
+        "mean_batch": segs / batches if batches else float("nan"),
+        "padding": 100.0 * pad / (real + pad) if real + pad else float("nan"),
+        "cpu_ms": 1000.0 * cpu / segs if segs else float("nan"),
         "errors": errors,
     }
 
 
+async def run_level(
+    protocol: str, server: Server, segments: list[dict], concurrency: int, requests: int, max_seconds: float
+) -> dict[str, float]:
+    async with Client(protocol, server, segments) as client:
+        await client.connections(concurrency)
+        await _drive(client.send, client.payloads, min(concurrency, 4), 8, 10)  # warm the connections
+        before, cpu0 = server.stats(), server.cpu_seconds()
+        lat, wall, errors = await _drive(client.send, client.payloads, concurrency, requests, max_seconds)
+        cpu = server.cpu_seconds() - cpu0
+        return _summary(server, before, server.stats(), cpu, lat, wall, errors)
+
+
+async def run_open(
+    protocol: str, server: Server, segments: list[dict], rate: float, requests: int, max_seconds: float
+) -> dict[str, float]:
+    async with Client(protocol, server, segments) as client:
+        await client.connections(64)
+        await _drive(client.send, client.payloads, 4, 8, 10)
+        before, cpu0 = server.stats(), server.cpu_seconds()
+        lat, wall, errors = await _open_loop(client.send, client.payloads, rate, requests, max_seconds, 64)
+        cpu = server.cpu_seconds() - cpu0
+        return _summary(server, before, server.stats(), cpu, lat, wall, errors)
+
+
 class Reference:
-    """The same work without the server, on batches of a given size padded like the server pads:
-    onnxruntime alone on prebuilt features, and the whole in-process pipeline (model.features +
-    onnxruntime + decode_outputs, what the server's worker thread runs)."""
+    """The same work without the server, on batches of a given size padded like the server pads
+    (segments grouped by agent bucket, as the batcher groups them): onnxruntime alone on prebuilt
+    features, and the whole in-process pipeline (model.features + onnxruntime + decode_outputs,
+    what the server's model thread runs)."""
 
     def __init__(self, model: Path, segments: list[dict], buckets: dict) -> None:
         from service.config import load_service_config
         from service.core import ScoringCore
         from service.metrics import Metrics
-        from service.runtime import ModelRuntime
+        from service.runtime import ModelRuntime, pick_bucket
 
         self.rt = ModelRuntime(
             model,
@@ -262,8 +388,20 @@ class Reference:
         self.core = ScoringCore(
             load_service_config(overrides={"model": str(model)}, environ={}), self.rt, Metrics()
         )
-        self.segs = [self.core.to_segment(self.core.parse(s)[0])[0] for s in segments]
+        segs = [self.core.prepare(s)[0] for s in segments]
+        self.segs = sorted(segs, key=lambda s: pick_bucket(s.num_agents, self.rt.buckets.agents))
         self._feeds: dict[int, list[dict]] = {}
+
+    def groups(self, batch: int) -> list[list[Any]]:
+        from service.runtime import pick_bucket
+
+        by_bucket: dict[int, list[Any]] = {}
+        for seg in self.segs:
+            by_bucket.setdefault(pick_bucket(seg.num_agents, self.rt.buckets.agents), []).append(seg)
+        out = []
+        for group in by_bucket.values():
+            out += [group[i : i + batch] for i in range(0, len(group) - batch + 1, batch)]
+        return out or [self.segs[:batch]]
 
     def feeds(self, batch: int) -> list[dict]:
         from model.features import build_features
@@ -271,32 +409,49 @@ class Reference:
 
         if batch not in self._feeds:
             out = []
-            for i in range(0, len(self.segs) - batch + 1, batch):
-                fb, _ = build_features(self.segs[i : i + batch], self.rt.feature_config)
+            for g in self.groups(batch):
+                fb, _ = build_features(g, self.rt.feature_config)
                 n = pick_bucket(fb["agent_mask"].shape[1], self.rt.buckets.agents)
                 m = pick_bucket(fb["map_mask"].shape[1], self.rt.buckets.polylines)
-                out.append(pad_batch(fb, batch, n, m))  # the server cuts batches to bucket sizes
+                out.append(pad_batch(fb, pick_bucket(len(g), self.rt.buckets.batch), n, m))
             for f in out[:2]:
                 self.rt.run(f)
             self._feeds[batch] = out
         return self._feeds[batch]
 
-    def measure(self, batch: int, seconds: float) -> tuple[float, float]:
-        """(segments/s of onnxruntime alone, segments/s of the in-process pipeline)."""
+    def measure(self, batch: int, seconds: float) -> dict[str, float]:
+        """segments/s and CPU ms per segment of onnxruntime alone and of the in-process pipeline."""
         feeds = self.feeds(batch)
-        done, t0 = 0, time.perf_counter()
+        done, t0, c0 = 0, time.perf_counter(), time.process_time()
         while time.perf_counter() - t0 < seconds:
             for f in feeds:
                 self.rt.run(f)
                 done += batch
-        ort_alone = done / (time.perf_counter() - t0)
-        groups = [self.segs[i : i + batch] for i in range(0, len(self.segs) - batch + 1, batch)]
-        done, t0 = 0, time.perf_counter()
+        ort = {"ceiling": done / (time.perf_counter() - t0)}
+        ort["ort_cpu_ms"] = 1000 * (time.process_time() - c0) / done
+        groups = self.groups(batch)
+        done, t0, c0 = 0, time.perf_counter(), time.process_time()
         while time.perf_counter() - t0 < seconds:
             for g in groups:
                 self.rt.score(g, self.core.top_k)
-                done += batch
-        return ort_alone, done / (time.perf_counter() - t0)
+                done += len(g)
+        ort["pipeline"] = done / (time.perf_counter() - t0)
+        ort["pipeline_cpu_ms"] = 1000 * (time.process_time() - c0) / done
+        return ort
+
+
+def _with_reference(r: dict[str, float], reference: Reference, seconds: float) -> dict[str, float]:
+    b = max(1, int(round(r["mean_batch"]))) if np.isfinite(r["mean_batch"]) else 1
+    r.update(reference.measure(b, seconds))
+    r["of_ceiling"] = 100.0 * r["throughput"] / r["ceiling"]
+    r["of_pipeline"] = 100.0 * r["throughput"] / r["pipeline"]
+    r["overhead_ms"] = r["cpu_ms"] - r["ort_cpu_ms"]  # everything but onnxruntime and the network
+    r["service_ms"] = r["cpu_ms"] - r["pipeline_cpu_ms"]  # protocol, validation, queueing
+    return r
+
+
+def _median(runs: list[dict[str, float]]) -> dict[str, float]:
+    return {k: statistics.median(r[k] for r in runs) for k in runs[0]}
 
 
 def main() -> None:
@@ -312,11 +467,15 @@ def main() -> None:
     ap.add_argument("--reference-seconds", type=float, default=1.5, help="time of each reference measurement")
     ap.add_argument("--max-batch-segments", type=int, default=64)
     ap.add_argument("--max-queue-delay-ms", type=float, default=2.0)
+    ap.add_argument("--workers-concurrency", type=int, default=32, help="clients of the 1 vs 2 workers runs")
+    ap.add_argument("--skip", default="", help="leave out (comma list): batching-off, half-load, workers")
     ap.add_argument("--quick", action="store_true", help="200 requests, 3 s, 1 repeat per level")
     args = ap.parse_args()
     if args.quick:
         args.requests, args.seconds, args.repeats, args.reference_seconds = 200, 3.0, 1, 1.0
+    skip = set(filter(None, args.skip.split(",")))
     levels = [int(c) for c in args.concurrency.split(",")]
+    protocols = args.protocols.split(",")
     model = pick_model(args.model)
     from service_support import real_segments
 
@@ -325,7 +484,7 @@ def main() -> None:
     print(
         f"model {model.name}, {len(segments)} real segments from {Path(args.recording).name} "
         f"(agents per segment: median {statistics.median(agents)}, max {max(agents)}), "
-        f"cpu cores {os.cpu_count()}",
+        f"cpu cores {os.cpu_count()}, load average at start {os.getloadavg()[0]:.1f}",
         flush=True,
     )
     from service.config import ServiceConfig
@@ -337,56 +496,110 @@ def main() -> None:
         "agents": d.agent_buckets,
         "polylines": d.polyline_buckets,
     }
-    settings = {
-        "on": [
-            "--max-batch-segments",
-            str(args.max_batch_segments),
-            "--max-queue-delay-ms",
-            str(args.max_queue_delay_ms),
-        ],
-        "off": ["--max-batch-segments", "1", "--max-queue-delay-ms", "0"],
-    }
+    on = ["--max-batch-segments", str(args.max_batch_segments)]
+    on += ["--max-queue-delay-ms", str(args.max_queue_delay_ms)]
+    settings = {"on": on, "off": ["--max-batch-segments", "1", "--max-queue-delay-ms", "0"]}
+    if "batching-off" in skip:
+        del settings["off"]
     reference = Reference(model, segments, buckets)
-    rows = []
+    rows, half, workers = [], [], []
     for name, extra in settings.items():
         server = Server(model, extra).wait_ready()
         try:
-            for protocol in args.protocols.split(","):
+            for protocol in protocols:
                 for c in levels:
                     runs = []
                     for _ in range(args.repeats):  # each run with its reference measured right after it
                         r = asyncio.run(run_level(protocol, server, segments, c, args.requests, args.seconds))
-                        b = max(1, int(round(r["mean_batch"]))) if np.isfinite(r["mean_batch"]) else 1
-                        r["ceiling"], r["pipeline"] = reference.measure(b, args.reference_seconds)
-                        r["overhead"] = 100.0 * (1.0 - r["throughput"] / r["ceiling"])
-                        r["server_overhead"] = 100.0 * (1.0 - r["throughput"] / r["pipeline"])
-                        runs.append(r)
-                    row = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+                        runs.append(_with_reference(r, reference, args.reference_seconds))
+                    row = _median(runs)
                     row.update(protocol=protocol, batching=name, concurrency=c)
                     rows.append(row)
                     print(
-                        f"  {protocol} batching={name} c={c}: {row['throughput']:.1f} seg/s, "
+                        f"  {protocol} batching={name} c={c}: {row['throughput']:.1f} seg/s "
+                        f"({row['of_ceiling']:.0f}% of onnxruntime alone {row['ceiling']:.1f}), "
                         f"p50 {row['p50_ms']:.1f} ms, p99 {row['p99_ms']:.1f} ms, "
-                        f"batch {row['mean_batch']:.1f}, errors {row['errors']:.0f}, "
-                        f"onnxruntime {row['ceiling']:.1f}, pipeline {row['pipeline']:.1f} seg/s",
+                        f"batch {row['mean_batch']:.1f}, "
+                        f"padding {row['padding']:.0f}%, server cpu {row['cpu_ms']:.2f} ms/seg, "
+                        f"overhead {row['overhead_ms']:.2f} ms/seg, errors {row['errors']:.0f}",
                         flush=True,
                     )
+                if name == "on" and "half-load" not in skip:
+                    mine = [r for r in rows if (r["protocol"], r["batching"]) == (protocol, name)]
+                    peak = max(r["throughput"] for r in mine)
+                    runs = []
+                    for _ in range(args.repeats):
+                        load = run_open(protocol, server, segments, peak / 2, args.requests, args.seconds)
+                        runs.append(asyncio.run(load))
+                    h = _median(runs)
+                    h.update(protocol=protocol, rate=peak / 2)
+                    half.append(h)
+                    print(f"  {protocol} open loop at {peak / 2:.1f} seg/s (half peak): "
+                          f"p50 {h['p50_ms']:.1f} ms, p99 {h['p99_ms']:.1f} ms", flush=True)
         finally:
             server.stop()
+    if "workers" not in skip:
+        for n in (1, 2):
+            server = Server(model, on, workers=n).wait_ready()
+            try:
+                for protocol in protocols:
+                    runs = []
+                    for _ in range(args.repeats):
+                        r = asyncio.run(run_level(protocol, server, segments, args.workers_concurrency,
+                                                  args.requests, args.seconds))
+                        runs.append(r)
+                    w = _median(runs)
+                    w.update(protocol=protocol, workers=n)
+                    workers.append(w)
+                    print(f"  {protocol} workers={n} c={args.workers_concurrency}: "
+                          f"{w['throughput']:.1f} seg/s, p50 {w['p50_ms']:.1f} ms, p99 {w['p99_ms']:.1f} ms",
+                          flush=True)
+            finally:
+                server.stop()
+    print_tables(rows, half, workers, args)
+
+
+def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: argparse.Namespace) -> None:
     print()
-    print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared machine)")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(
-        "| protocol | batching | concurrency | segments/s | p50 ms | p99 ms | mean batch | "
-        "onnxruntime alone, same batch (seg/s) | service overhead vs onnxruntime | "
-        "features+onnxruntime+decode in-process (seg/s) | overhead vs that |"
+        "| protocol | batching | clients | segments/s | p50 ms | p99 ms | mean batch | padding | "
+        "onnxruntime alone (seg/s) | of that | pipeline in-process (seg/s) | of that | "
+        "server CPU ms/seg | onnxruntime CPU ms/seg | overhead ms/seg |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['protocol']} | {r['batching']} | {r['concurrency']} | {r['throughput']:.1f} | "
-            f"{r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['mean_batch']:.1f} | {r['ceiling']:.1f} | "
-            f"{r['overhead']:.0f}% | {r['pipeline']:.1f} | {r['server_overhead']:.0f}% |"
+            f"{r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['mean_batch']:.1f} | {r['padding']:.0f}% | "
+            f"{r['ceiling']:.1f} | {r['of_ceiling']:.0f}% | {r['pipeline']:.1f} | {r['of_pipeline']:.0f}% | "
+            f"{r['cpu_ms']:.2f} | {r['ort_cpu_ms']:.2f} | {r['overhead_ms']:.2f} |"
         )
+    keyed = {(r["protocol"], r["batching"], r["concurrency"]): r for r in rows}
+    pairs = [(p, c) for (p, b, c) in keyed if b == "on" and (p, "off", c) in keyed]
+    if pairs:
+        print()
+        print("| protocol | clients | batching on (seg/s) | off (seg/s) | on / off |")
+        print("|---|---|---|---|---|")
+        for p, c in pairs:
+            a, b = keyed[(p, "on", c)]["throughput"], keyed[(p, "off", c)]["throughput"]
+            print(f"| {p} | {c} | {a:.1f} | {b:.1f} | {a / b:.2f} |")
+    if half:
+        print()
+        print("| protocol | open-loop rate (half peak, seg/s) | p50 ms | p99 ms | p99 / p50 |")
+        print("|---|---|---|---|---|")
+        for h in half:
+            print(f"| {h['protocol']} | {h['rate']:.1f} | {h['p50_ms']:.1f} | {h['p99_ms']:.1f} | "
+                  f"{h['p99_ms'] / h['p50_ms']:.2f} |")
+    if workers:
+        print()
+        c = args.workers_concurrency
+        print(f"| protocol | 1 worker (seg/s) | 2 workers (seg/s) | 2 / 1 | clients {c} |")
+        print("|---|---|---|---|---|")
+        by = {(w["protocol"], w["workers"]): w["throughput"] for w in workers}
+        for p in dict.fromkeys(w["protocol"] for w in workers):
+            if (p, 1) in by and (p, 2) in by:
+                print(f"| {p} | {by[(p, 1)]:.1f} | {by[(p, 2)]:.1f} | {by[(p, 2)] / by[(p, 1)]:.2f} | |")
 
 
 if __name__ == "__main__":
