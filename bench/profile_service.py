@@ -7,7 +7,8 @@ Runs, in this process and one thread, what a server does per request: HTTP (orjs
 validation -> features -> onnxruntime -> decoding -> result JSON -> orjson) and gRPC (parse the
 serialized request -> validation -> ... -> Result message -> serialize), batch size 1, under
 pyinstrument (`pip install pyinstrument`, in the `dev` extra), and prints the profile plus the
-mean milliseconds per segment of each stage (the stage times are taken in a second, unprofiled pass).
+mean CPU milliseconds per segment of each stage (process CPU time, so less disturbed by other
+load than wall time; taken in a second, unprofiled pass).
 """
 
 from __future__ import annotations
@@ -62,10 +63,10 @@ def main() -> None:
     scorer = RiskScorer(core)
     stages: dict[str, float] = {}
 
-    def timed(name: str, fn, *a):
-        t0 = time.perf_counter()
+    def timed(name: str, fn, *a):  # CPU time of the process (onnxruntime's threads included)
+        t0 = time.process_time()
         out = fn(*a)
-        stages[name] = stages.get(name, 0.0) + time.perf_counter() - t0
+        stages[name] = stages.get(name, 0.0) + time.process_time() - t0
         return out
 
     def http_one(body: bytes) -> bytes:
@@ -113,7 +114,7 @@ def main() -> None:
             http_one(b)
             grpc_one(w)
             n += 1
-    print(f"mean ms per segment over {n} segments per protocol ({model.name}):")
+    print(f"mean CPU ms per segment over {n} segments per protocol ({model.name}):")
     for name, s in sorted(stages.items()):
         share = 2 if name.startswith("model") else 1  # the model stage ran for both protocols
         print(f"  {name:40s} {1000 * s / (n * share):7.2f}")

@@ -81,11 +81,14 @@ class Buckets:
 
 
 def _pad_axis(a: np.ndarray, axis: int, size: int) -> np.ndarray:
+    """`a` zero-padded at the end of `axis` to `size` (as np.pad, without its per-call overhead)."""
     if a.shape[axis] == size:
         return a
-    widths = [(0, 0)] * a.ndim
-    widths[axis] = (0, size - a.shape[axis])
-    return np.pad(a, widths)
+    shape = list(a.shape)
+    shape[axis] = size
+    out = np.zeros(shape, dtype=a.dtype)
+    out[tuple(slice(0, k) for k in a.shape)] = a
+    return out
 
 
 def pad_batch(batch: FeatureBatch, b: int, n: int, m: int) -> dict[str, np.ndarray]:

@@ -120,3 +120,15 @@ def test_grouped_batches_score_like_one_segment_at_a_time(core):
         for a, b in zip(got["agents"], want["agents"], strict=True):
             np.testing.assert_allclose(a["risk"], b["risk"], rtol=1e-6, atol=1e-6)
             np.testing.assert_allclose(a["trajectories"], b["trajectories"], rtol=1e-6, atol=1e-6)
+
+
+def test_pad_axis_equals_numpy_pad():
+    from service.runtime import _pad_axis
+
+    rng = np.random.default_rng(0)
+    for a in (rng.normal(size=(2, 3, 4)).astype(np.float32), rng.normal(size=(2, 3)) > 0):
+        for axis in range(a.ndim):
+            widths = [(0, 0)] * a.ndim
+            widths[axis] = (0, 5)
+            got = _pad_axis(a, axis, a.shape[axis] + 5)
+            assert got.dtype == a.dtype and np.array_equal(got, np.pad(a, widths))
