@@ -73,6 +73,10 @@ class ServiceConfig:
         "onnxruntime providers in order of preference; the first available one is used",
     )
     intra_op_threads: int = _knob(0, "onnxruntime intra-op threads (0 = onnxruntime's default)")
+    intra_op_spinning: bool = _knob(
+        False, "let onnxruntime's intra-op threads spin-wait between operators (off: they sleep, leaving "
+        "the CPU to the event loop; spinning is faster only on otherwise idle cores)"
+    )
     warmup: bool = _knob(True, "run every shape bucket once before reporting ready")
     drain_grace_s: float = _knob(30.0, "s after SIGTERM to answer queued work before exiting anyway")
     retry_after_s: int = _knob(1, "Retry-After seconds sent with 503 responses")

@@ -152,6 +152,7 @@ class ModelRuntime:
         *,
         providers: Sequence[str] = _DEFAULTS.providers,
         intra_op_threads: int = 0,
+        intra_op_spinning: bool = False,
         max_batch_segments: int = _DEFAULTS.max_batch_segments,
         batch_buckets: Sequence[int] = _DEFAULTS.batch_buckets,
         agent_buckets: Sequence[int] = _DEFAULTS.agent_buckets,
@@ -166,6 +167,8 @@ class ModelRuntime:
         opts = ort.SessionOptions()
         if intra_op_threads > 0:
             opts.intra_op_num_threads = intra_op_threads
+        # spinning intra-op threads take the CPU the event loop and decoding need on small machines
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if intra_op_spinning else "0")
         opts.log_severity_level = 3
         try:
             self.session = ort.InferenceSession(str(self.path), opts, providers=_choose_providers(providers))

@@ -86,6 +86,7 @@ async def serve(
         cfg.model,
         providers=cfg.providers,
         intra_op_threads=cfg.intra_op_threads,
+        intra_op_spinning=cfg.intra_op_spinning,
         max_batch_segments=cfg.max_batch_segments,
         batch_buckets=cfg.batch_buckets,
         agent_buckets=cfg.agent_buckets,
