@@ -118,6 +118,31 @@ def main() -> None:
     for name, s in sorted(stages.items()):
         share = 2 if name.startswith("model") else 1  # the model stage ran for both protocols
         print(f"  {name:40s} {1000 * s / (n * share):7.2f}")
+    requests = [pb2.ScoreRequest.FromString(w) for w in wire]
+    compare_validation(core, [orjson.loads(b) for b in bodies], requests)
+
+
+def compare_validation(core, payloads: list, requests: list) -> None:
+    """Fast validation vs the reference path (pydantic + validate_segment), same segments, same run."""
+    import timeit
+
+    from service.convert import segment_to_dict
+
+    messages = [r.segments[0] for r in requests]
+    variants = {
+        "JSON, reference (pydantic + validate_segment)": lambda: [
+            core.to_segment(core.parse(p)[0]) for p in payloads
+        ],
+        "JSON, fast (service/validate.py)": lambda: [core.prepare(p) for p in payloads],
+        "protobuf, reference (to dict + pydantic + ...)": lambda: [
+            core.to_segment(core.parse(segment_to_dict(m))[0]) for m in messages
+        ],
+        "protobuf, fast (service/validate.py)": lambda: [core.prepare_message(m) for m in messages],
+    }
+    print("validation, ms per segment (best of 5 x 3 passes):")
+    for name, fn in variants.items():
+        best = min(timeit.repeat(fn, number=3, repeat=5)) / (3 * len(payloads))
+        print(f"  {name:48s} {1000 * best:7.3f}")
 
 
 if __name__ == "__main__":
