@@ -11,7 +11,8 @@ the sum over all workers (prometheus_client's MultiProcessCollector over the sha
 SIGTERM/SIGINT to the parent: forwarded to every worker, each drains as a single server does;
 the parent waits (drain_grace_s plus a margin, then kills), removes the metrics folder and exits.
 If a worker exits on its own, the others are stopped too and the parent exits with that
-worker's code (restarting is left to the process manager: systemd, Kubernetes, compose).
+worker's code (restarting is left to the process manager: systemd, Kubernetes, compose). On
+Linux a worker also gets SIGTERM when the supervisor dies (PR_SET_PDEATHSIG), so none outlives it.
 """
 
 from __future__ import annotations
@@ -53,6 +54,16 @@ def reserve_port(host: str, port: int) -> socket.socket:
     return sock
 
 
+def _die_with_parent() -> None:
+    """In the worker before exec (Linux): SIGTERM when the supervisor dies, even by SIGKILL."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: a killed supervisor leaves its workers to the process manager
+
+
 def config_to_env(cfg: ServiceConfig) -> str:
     return json.dumps(dataclasses.asdict(cfg))
 
@@ -88,7 +99,8 @@ def supervise(cfg: ServiceConfig) -> int:
     try:
         for i in range(n):
             worker_env = dict(env, **{INDEX_ENV: str(i)})
-            procs.append(subprocess.Popen([sys.executable, "-m", "service.workers"], env=worker_env))
+            command = [sys.executable, "-m", "service.workers"]
+            procs.append(subprocess.Popen(command, env=worker_env, preexec_fn=_die_with_parent))
         log_event(
             "supervisor",
             workers=n,

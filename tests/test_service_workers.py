@@ -110,3 +110,28 @@ def test_two_workers_share_both_ports_sum_metrics_and_stop_on_sigterm(tmp_path):
         assert not os.path.exists(sup["metrics_dir"])
     finally:
         server.kill()
+
+
+@pytest.mark.slow
+def test_workers_do_not_outlive_a_killed_supervisor(tmp_path):
+    model = build_test_model(tmp_path / "m.onnx")
+    server = ServerProcess(["--model", str(model), "--workers", "2", "--http-port", "0", "--grpc-port", "0",
+                            "--no-warmup", *SMALL])
+    pids: list[int] = []
+    try:
+        pids = server.wait_event("supervisor", 60)["pids"]
+        deadline = time.monotonic() + 120
+        while len({e.get("pid") for e in server.events if e.get("event") == "ready"}) < 2:
+            assert time.monotonic() < deadline and server.proc.poll() is None, server.output()[-3000:]
+            time.sleep(0.2)
+        server.proc.kill()  # SIGKILL: no chance to forward anything
+        server.proc.wait(10)
+        gone = time.monotonic() + 30
+        while any(_alive(p) for p in pids) and time.monotonic() < gone:
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in pids)
+    finally:
+        server.kill()
+        for p in pids:
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)
