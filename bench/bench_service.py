@@ -600,6 +600,41 @@ def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: 
         for p in dict.fromkeys(w["protocol"] for w in workers):
             if (p, 1) in by and (p, 2) in by:
                 print(f"| {p} | {by[(p, 1)]:.1f} | {by[(p, 2)]:.1f} | {by[(p, 2)] / by[(p, 1)]:.2f} | |")
+    print_bars(rows, half, workers)
+
+
+def print_bars(rows: list[dict], half: list[dict], workers: list[dict]) -> None:
+    """Issue 13's bars against this run's figures (met / not met / not measured)."""
+
+    def verdict(ok: bool | None) -> str:
+        return "not measured" if ok is None else ("met" if ok else "NOT met")
+
+    print()
+    print("bars (issue 13):")
+    for protocol, bar in (("grpc", 2.0), ("http", 4.0)):
+        mine = [r["overhead_ms"] for r in rows if r["protocol"] == protocol and r["batching"] == "on"
+                and r["concurrency"] >= 8]
+        value = statistics.median(mine) if mine else float("nan")
+        print(f"  serving overhead {protocol} <= {bar} ms/segment (median over >= 8 clients, batching on): "
+              f"{value:.2f} ms -> {verdict(value <= bar if mine else None)}")
+    share = [r["of_ceiling"] for r in rows if r["batching"] == "on" and r["concurrency"] >= 8]
+    low = min(share) if share else float("nan")
+    print(f"  throughput >= 85% of onnxruntime alone at >= 8 clients (lowest row): {low:.0f}% -> "
+          f"{verdict(low >= 85 if share else None)}")
+    by = {(w["protocol"], w["workers"]): w["throughput"] for w in workers}
+    ratios = [by[(p, 2)] / by[(p, 1)] for p in ("http", "grpc") if (p, 1) in by and (p, 2) in by]
+    print(f"  1 -> 2 workers >= 1.7x (lowest protocol): {min(ratios) if ratios else float('nan'):.2f}x -> "
+          f"{verdict(min(ratios) >= 1.7 if ratios else None)}")
+    keyed = {(r["protocol"], r["batching"], r["concurrency"]): r["throughput"] for r in rows}
+    onoff = [
+        v / keyed[(p, "off", c)] for (p, b, c), v in keyed.items() if b == "on" and (p, "off", c) in keyed
+    ]
+    print(f"  batching on >= off at every concurrency (lowest on/off): "
+          f"{min(onoff) if onoff else float('nan'):.2f} -> {verdict(min(onoff) >= 1.0 if onoff else None)}")
+    tails = [h["p99_ms"] / h["p50_ms"] for h in half]
+    worst = max(tails) if tails else float("nan")
+    print(f"  p99 <= 3 x p50 at half peak load (highest protocol): {worst:.2f}x -> "
+          f"{verdict(worst <= 3.0 if tails else None)}")
 
 
 if __name__ == "__main__":

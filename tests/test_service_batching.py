@@ -132,3 +132,4 @@ def test_pad_axis_equals_numpy_pad():
             widths[axis] = (0, 5)
             got = _pad_axis(a, axis, a.shape[axis] + 5)
             assert got.dtype == a.dtype and np.array_equal(got, np.pad(a, widths))
+

@@ -1,5 +1,5 @@
 """`serve --workers 2` as a real server on loopback: both workers answer on both ports, /metrics
-sums over them, SIGTERM stops every process."""
+sums over them, SIGTERM stops every process; the HTTP sockets' options."""
 
 from __future__ import annotations
 
@@ -135,3 +135,23 @@ def test_workers_do_not_outlive_a_killed_supervisor(tmp_path):
         for p in pids:
             if _alive(p):
                 os.kill(p, signal.SIGKILL)
+
+
+def test_http_listening_socket_disables_nagle():
+    """Accepted connections inherit TCP_NODELAY (else a body waits for the client's delayed ACK)."""
+    import socket
+
+    from service.server import _bind
+
+    for reuse in (False, True):
+        sock = _bind("127.0.0.1", 0, reuse_port=reuse)
+        try:
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1
+            sock.setblocking(True)
+            peer = socket.create_connection(sock.getsockname())
+            conn, _ = sock.accept()
+            assert conn.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1
+            conn.close()
+            peer.close()
+        finally:
+            sock.close()
