@@ -502,7 +502,20 @@ def main() -> None:
     if "batching-off" in skip:
         del settings["off"]
     reference = Reference(model, segments, buckets)
-    rows, half, workers = [], [], []
+    rows: list[dict] = []
+    half: list[dict] = []
+    workers: list[dict] = []
+    try:
+        run_phases(
+            args, model, segments, reference, settings, on, levels, protocols, skip, rows, half, workers
+        )
+    except KeyboardInterrupt:  # e.g. `timeout -s INT`: print what was measured so far
+        print("interrupted: the tables below hold the levels measured before", flush=True)
+    print_tables(rows, half, workers, args)
+
+
+def run_phases(args, model, segments, reference, settings, on, levels, protocols, skip, rows, half, workers):
+    """The measured phases (closed loops, half-load open loops, workers); appends to the lists."""
     for name, extra in settings.items():
         server = Server(model, extra).wait_ready()
         try:
@@ -556,7 +569,6 @@ def main() -> None:
                           flush=True)
             finally:
                 server.stop()
-    print_tables(rows, half, workers, args)
 
 
 def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: argparse.Namespace) -> None:
