@@ -10,7 +10,7 @@ largest allowed batch size (the runtime's batch buckets; the rest stay first in 
 are never padded with copies either. An idle model waits up to max_queue_delay_ms after a
 batch's first segment for more, but only while arrivals come faster than that (an estimate of the
 gap between requests), so a lone client is never delayed; work that queued while the model was
-busy is taken at once. Padded rows are counted (`riskscreen_batch_padded_agent_rows`) beside the
+busy is taken at once. Padded rows are counted (`riskscreen_batch_agent_rows_total{kind}`) beside the
 real agents. Jobs whose deadline passed while queued are answered DeadlineExceeded without being
 computed. `close()` stops new work; the worker still answers everything already queued.
 """

@@ -72,7 +72,11 @@ class MapIndex:
         else:
             self.lo = self.hi = np.zeros((0, 2))
             self.max_abs = 0.0
-        self.types_ok = all(p.type in POLYLINE_TYPES for p in polylines)
+        self.types_ok = all(  # types and shapes validate_segment accepts
+            p.type in POLYLINE_TYPES and np.ndim(p.points) == 2 and np.shape(p.points)[1] == 2
+            and len(p.points) >= 2
+            for p in polylines
+        )
 
     def near(self, center: np.ndarray, radius: float) -> list[Polyline]:
         nearest = np.clip(center[None, :], self.lo, self.hi)

@@ -227,3 +227,11 @@ def test_build_features_does_not_validate_a_validated_segment_again(core, monkey
     plain = Segment(**{f: getattr(fast, f) for f in Segment.__dataclass_fields__})
     build_features([plain], core.runtime.feature_config)
     assert calls == [fast.id]
+
+
+def test_a_map_that_fails_the_segment_rules_takes_the_reference_path(core):
+    odd = MapIndex([*MAP, Polyline("centerline", np.array([[1000.0, 2000.0]]))])  # one point
+    assert not odd.types_ok
+    far = MapIndex([*MAP, Polyline("centerline", np.array([[0.0, 0.0], [5e6, 0.0]]))])
+    assert far.max_abs > core.limits.max_coordinate_m
+    assert MapIndex(MAP).types_ok and MapIndex(MAP).max_abs <= core.limits.max_coordinate_m
