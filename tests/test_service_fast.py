@@ -235,3 +235,25 @@ def test_a_map_that_fails_the_segment_rules_takes_the_reference_path(core):
     far = MapIndex([*MAP, Polyline("centerline", np.array([[0.0, 0.0], [5e6, 0.0]]))])
     assert far.max_abs > core.limits.max_coordinate_m
     assert MapIndex(MAP).types_ok and MapIndex(MAP).max_abs <= core.limits.max_coordinate_m
+
+
+MAPS = RECORDING.parents[2] / "maps"
+
+
+@pytest.mark.skipif(not MAPS.is_dir() or not RECORDING.is_file(), reason="needs ../shared/data (INTERACTION)")
+def test_real_map_id_segments_go_fast_and_equal_the_reference(core):
+    from service_support import real_segments
+
+    from service.core import load_maps
+
+    maps = load_maps(str(MAPS))
+    real = ScoringCore(core.cfg, core.runtime, Metrics(), maps)
+    name = RECORDING.parent.name
+    assert maps[name].types_ok
+    for d in real_segments(RECORDING, 4):
+        d.pop("map", None)
+        d["map_id"] = name
+        d = _wire(d)
+        fast = real.validator.from_json(d)
+        assert fast is not None and fast.polylines
+        _assert_identical(fast, _reference(real, d))
