@@ -155,3 +155,16 @@ def test_http_listening_socket_disables_nagle():
             peer.close()
         finally:
             sock.close()
+
+
+def test_a_worker_that_cannot_start_stops_the_supervisor_with_its_code(tmp_path):
+    server = ServerProcess(["--model", str(tmp_path / "missing.onnx"), "--workers", "2", "--http-port", "0",
+                            "--grpc-port", "0", *SMALL])
+    try:
+        assert server.wait_exit(120) == 2
+        failed = [e for e in server.events if e.get("event") == "worker_failed"]
+        assert failed and "missing.onnx" in failed[0]["error"]
+        stopped = [e for e in server.events if e.get("event") == "supervisor_stopped"]
+        assert stopped and stopped[0]["code"] == 2
+    finally:
+        server.kill()
