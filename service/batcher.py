@@ -9,10 +9,12 @@ network computes (segments x padded agents), would pass max_batch_agents, then t
 largest allowed batch size (the runtime's batch buckets; the rest stay first in line), so batches
 are never padded with copies either. An idle model waits up to max_queue_delay_ms after a
 batch's first segment for more, but only while arrivals come faster than that (an estimate of the
-gap between requests), so a lone client is never delayed; work that queued while the model was
-busy is taken at once. Padded rows are counted (`riskscreen_batch_agent_rows_total{kind}`) beside the
-real agents. Jobs whose deadline passed while queued are answered DeadlineExceeded without being
-computed. `close()` stops new work; the worker still answers everything already queued.
+gap between requests), so a lone client is never delayed. Work that queued while the model was
+busy is taken at once, but about half of it (double buffering: the rest is the next batch, so
+the event loop answers one batch's clients while the model computes the next). Padded rows are
+counted (`riskscreen_batch_agent_rows_total{kind}`) beside the real agents. Jobs whose deadline
+passed while queued are answered DeadlineExceeded without being computed. `close()` stops new
+work; the worker still answers everything already queued.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import asyncio
 import collections
 import concurrent.futures
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -69,6 +72,7 @@ class BatchPolicy:
     max_queue_segments: int
     batch_sizes: tuple[int, ...] = ()  # allowed batch sizes (the runtime's buckets); () = any size
     agent_buckets: tuple[int, ...] = ()  # padded agent counts (the runtime's buckets); () = unpadded
+    double_buffer: bool = True  # work that piled up while the model was busy: take at most half
 
     def bucket(self, agents: int) -> int:
         """The padded agent count of a segment with `agents` agents."""
@@ -96,6 +100,7 @@ class Batcher:
         self._arrived = asyncio.Event()
         self._last_submit: float | None = None
         self._gap_s = 0.0  # smoothed time between requests (0 until measured: wait for company)
+        self._last_done = -math.inf  # perf_counter when the model last finished a batch
         self._depth = 0  # accepted, not yet computing (queue + holdover + batch being collected)
         self._closed = False
         self._executor = concurrent.futures.ThreadPoolExecutor(
@@ -251,6 +256,12 @@ class Batcher:
         if group is None:  # everything expired or was abandoned while waiting
             return []
         take = min(len(group), self._cap(group))
+        if p.double_buffer and group[0].enqueued < self._last_done:
+            # a backlog that formed while the model was busy: leave about half of it queued, so the
+            # next batch is ready when this one ends and the event loop answers this one's clients
+            # (and reads their next requests) while the model computes, instead of in turn
+            queued = sum(len(g) for g in self._groups.values())
+            take = min(take, max(1, math.ceil(queued / 2)))
         sizes = p.batch_sizes
         if sizes and take not in sizes:
             take = max((s for s in sizes if s <= take), default=take)  # cut, never pad with copies
@@ -292,7 +303,8 @@ class Batcher:
                 error = None
             except Exception as exc:  # noqa: BLE001 - every job must still get an answer
                 results, error = [None] * len(live), ComputeFailed(f"scoring failed: {exc}")
-            compute_s = time.perf_counter() - t0
+            self._last_done = time.perf_counter()
+            compute_s = self._last_done - t0
             self._computing = []
             self.batches_run += 1
             self.segments_computed += len(live)
