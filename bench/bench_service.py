@@ -18,9 +18,10 @@ ratio compares figures taken under the same machine load:
   decode_outputs).
 
 Serving overhead per segment = server CPU ms per segment - onnxruntime's CPU ms per segment:
-everything but the network and the network itself (HTTP/gRPC framework, JSON/protobuf,
-validation, queueing, features, decoding; the kernel's loopback work for the server's sockets is
-in its stime too). Also printed: batching on / off per concurrency, p50/p99 at half the peak
+everything but the model and the network (HTTP/gRPC framework, JSON/protobuf, validation,
+queueing, features, decoding; the kernel's loopback work for the server's sockets is in its
+stime too). "server minus pipeline" leaves features and decoding out as well (the protocol and
+service layer alone). Also printed: batching on / off per concurrency, p50/p99 at half the peak
 load (an open loop at half the best closed-loop throughput of that protocol), and 1 vs 2
 workers (`--workers 2`, batching on). Figures are medians of --repeats runs. The servers run as
 separate processes (`python -m service serve`); only loopback addresses are used, and every level
@@ -577,15 +578,17 @@ def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: 
     print(
         "| protocol | batching | clients | segments/s | p50 ms | p99 ms | mean batch | padding | "
         "onnxruntime alone (seg/s) | of that | pipeline in-process (seg/s) | of that | "
-        "server CPU ms/seg | onnxruntime CPU ms/seg | overhead ms/seg |"
+        "server CPU ms/seg | onnxruntime CPU ms/seg | overhead ms/seg | pipeline CPU ms/seg | "
+        "server minus pipeline ms/seg |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['protocol']} | {r['batching']} | {r['concurrency']} | {r['throughput']:.1f} | "
             f"{r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['mean_batch']:.1f} | {r['padding']:.0f}% | "
             f"{r['ceiling']:.1f} | {r['of_ceiling']:.0f}% | {r['pipeline']:.1f} | {r['of_pipeline']:.0f}% | "
-            f"{r['cpu_ms']:.2f} | {r['ort_cpu_ms']:.2f} | {r['overhead_ms']:.2f} |"
+            f"{r['cpu_ms']:.2f} | {r['ort_cpu_ms']:.2f} | {r['overhead_ms']:.2f} | "
+            f"{r['pipeline_cpu_ms']:.2f} | {r['service_ms']:.2f} |"
         )
     keyed = {(r["protocol"], r["batching"], r["concurrency"]): r for r in rows}
     pairs = [(p, c) for (p, b, c) in keyed if b == "on" and (p, "off", c) in keyed]
