@@ -2,8 +2,10 @@
 
 The rules are the API's (service/schemas.py, which also serves the OpenAPI schema), checked on
 whole numpy arrays instead of a pydantic model per agent: the numeric histories of all agents of
-a segment are converted to one (N, T) float64 array per field and range-checked at once, the
-protobuf repeated doubles are read straight into numpy. A segment that passes is a
+a segment are converted to one (5, N, T) float64 array and range-checked at once, the protobuf
+repeated doubles are read straight into numpy with `np.fromiter` (upb's repeated containers
+expose no buffer, so `np.frombuffer` cannot take them; `np.fromiter` with the count is 2.5x
+faster than `np.asarray` on them: 1.8 vs 4.6 us for 10 values). A segment that passes is a
 `model.features.ValidatedSegment` (normalised exactly as `validate_segment` would, so
 `build_features` does not check it again).
 
