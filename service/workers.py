@@ -42,7 +42,13 @@ POLL_S = 0.1
 
 
 def reserve_port(host: str, port: int) -> socket.socket:
-    """A bound (not listening) SO_REUSEPORT socket: holds the port number for the workers."""
+    """A bound (not listening) SO_REUSEPORT socket: holds the port number for the workers.
+
+    SO_REUSEPORT would also let this bind beside another server of the same user that uses it
+    (a second `serve --workers`), which would then share its connections: a port that already
+    accepts connections is refused instead."""
+    if port and _accepts(host, port):
+        raise OSError(f"cannot bind {host}:{port}: another server is listening there")
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
@@ -52,6 +58,15 @@ def reserve_port(host: str, port: int) -> socket.socket:
         sock.close()
         raise OSError(f"cannot bind {host}:{port}: {exc}") from None
     return sock
+
+
+def _accepts(host: str, port: int) -> bool:
+    target = {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
+    try:
+        with socket.create_connection((target, port), timeout=0.5):
+            return True
+    except OSError:
+        return False
 
 
 def _die_with_parent() -> None:

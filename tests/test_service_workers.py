@@ -168,3 +168,22 @@ def test_a_worker_that_cannot_start_stops_the_supervisor_with_its_code(tmp_path)
         assert stopped and stopped[0]["code"] == 2
     finally:
         server.kill()
+
+
+def test_workers_refuse_a_port_another_server_listens_on():
+    import socket
+
+    from service.workers import reserve_port
+
+    other = socket.socket()
+    other.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)  # even one that allows sharing
+    other.bind(("127.0.0.1", 0))
+    other.listen(1)
+    try:
+        with pytest.raises(OSError, match="another server is listening"):
+            reserve_port("127.0.0.1", other.getsockname()[1])
+        free = reserve_port("127.0.0.1", 0)
+        assert free.getsockname()[1] > 0
+        free.close()
+    finally:
+        other.close()
