@@ -41,8 +41,14 @@ class ServiceConfig:
     host: str = _knob("127.0.0.1", "address both servers bind (0.0.0.0 in the container)")
     http_port: int = _knob(8000, "HTTP port (0 = pick a free one)")
     grpc_port: int = _knob(50051, "gRPC port (0 = pick a free one)")
+    workers: int = _knob(
+        1, "server processes sharing both ports (SO_REUSEPORT), each with its own model session; "
+        "/metrics sums over them"
+    )
     max_batch_segments: int = _knob(64, "most segments in one model call")
-    max_batch_agents: int = _knob(1024, "most real agents (summed over segments) in one model call")
+    max_batch_agents: int = _knob(
+        1024, "most agent rows (segments x padded agents, a batch's estimated cost) in one model call"
+    )
     max_queue_delay_ms: float = _knob(2.0, "ms the batcher waits after the first queued segment for more")
     max_queue_segments: int = _knob(1024, "bounded queue: segments waiting beyond this are refused (503)")
     default_deadline_ms: float = _knob(
@@ -67,6 +73,10 @@ class ServiceConfig:
         "onnxruntime providers in order of preference; the first available one is used",
     )
     intra_op_threads: int = _knob(0, "onnxruntime intra-op threads (0 = onnxruntime's default)")
+    intra_op_spinning: bool = _knob(
+        False, "let onnxruntime's intra-op threads spin-wait between operators (off: they sleep, leaving "
+        "the CPU to the event loop; spinning is faster only on otherwise idle cores)"
+    )
     warmup: bool = _knob(True, "run every shape bucket once before reporting ready")
     drain_grace_s: float = _knob(
         20.0, "s after SIGTERM to answer queued work before exiting anyway (idle streams end at once)"
@@ -93,6 +103,7 @@ class ServiceConfig:
 
     def __post_init__(self) -> None:
         positive = (
+            "workers",
             "max_batch_segments",
             "max_batch_agents",
             "max_queue_segments",

@@ -17,7 +17,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection, reflection_pb2, reflection_pb2_grpc
 
 from service import grpc_stubs
-from service.convert import error_result, scored_to_result, segment_to_dict
+from service.convert import error_result, scored_to_result
 from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, QueueFull, ScoringCore
 from service.logs import log_request
 from service.security import ApiKeyInterceptor, grpc_credentials, load_api_keys
@@ -124,10 +124,7 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         return len(self._readers)
 
     def _prepare(self, message: Any, index: int | None) -> tuple[Any, int]:
-        prefix = f"segments[{index}]." if index is not None else ""
-        loc = ("segments", index) if index is not None else ()
-        parsed = self.core.parse(segment_to_dict(message, prefix), prefix=loc)[0]
-        return self.core.to_segment(parsed, prefix)
+        return self.core.prepare_message(message, index)
 
     async def Score(self, raw: bytes, context: grpc.aio.ServicerContext) -> Any:
         rid = _request_id(context)
@@ -296,12 +293,15 @@ def _method_handlers(scorer: RiskScorer) -> dict[str, Any]:
     }
 
 
-def create_grpc_server(core: ScoringCore, host: str, port: int) -> tuple[grpc.aio.Server, int, Any]:
-    """(server, bound port, health servicer); call `await server.start()` on the serving loop."""
+def create_grpc_server(
+    core: ScoringCore, host: str, port: int, reuse_port: bool = False
+) -> tuple[grpc.aio.Server, int, Any]:
+    """(server, bound port, health servicer); call `await server.start()` on the serving loop.
+    `reuse_port`: SO_REUSEPORT, for --workers processes sharing the port."""
     options = [
         ("grpc.max_receive_message_length", transport_limit(core.cfg.max_payload_bytes)),
         ("grpc.max_send_message_length", max(core.cfg.max_payload_bytes, 64 * 1024 * 1024)),
-        ("grpc.so_reuseport", 0),
+        ("grpc.so_reuseport", 1 if reuse_port else 0),
     ]
     digests = load_api_keys(core.cfg)
     interceptors = [ApiKeyInterceptor(digests, core.metrics)] if digests else None

@@ -323,9 +323,7 @@ def create_app(core: ScoringCore) -> FastAPI:
             payload = _load_json(body)
         except (ValueError, UnicodeDecodeError) as exc:
             raise InputError.one("body", f"not valid JSON: {exc}", "json_invalid") from None
-        parsed = core.parse(payload)
-        prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
-        return payload, [core.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
+        return payload, core.prepare_request(payload)
 
     @app.post(
         "/score",

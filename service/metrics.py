@@ -1,6 +1,12 @@
-"""Prometheus metrics of one server instance (own registry, so several servers can share a process)."""
+"""Prometheus metrics of one server instance (own registry, so several servers can share a process).
+
+With `--workers N` (PROMETHEUS_MULTIPROC_DIR set by the supervisor before the workers start),
+prometheus_client keeps every value in files of that folder and `render` reports the sum over
+all workers (gauges: as each one's multiprocess_mode says)."""
 
 from __future__ import annotations
+
+import os
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
@@ -84,15 +90,34 @@ class Metrics:
             ["reason"],
             registry=r,
         )
-        self.queue_depth = Gauge(
-            "riskscreen_queue_depth", "Segments waiting in the queue (unit: segments)", registry=r
+        self.batch_agent_rows = Counter(
+            "riskscreen_batch_agent_rows",
+            "Agent rows the network computed, by kind: real agents, or padding (batch rows x padded agents"
+            " - real agents); padding / (real + padding) is the padding waste (unit: agent rows)",
+            ["kind"],
+            registry=r,
         )
-        self.ready = Gauge("riskscreen_ready", "1 when the server accepts work", registry=r)
+        self.queue_depth = Gauge(
+            "riskscreen_queue_depth", "Segments waiting in the queue (unit: segments)", registry=r,
+            multiprocess_mode="livesum",
+        )
+        self.ready = Gauge(
+            "riskscreen_ready", "1 when the server accepts work (every worker)", registry=r,
+            multiprocess_mode="livemin",
+        )
         self.model_info = Gauge(
             "riskscreen_model_info",
             "The served model (always 1; its identity is in the labels)",
             ["name", "version", "sha256", "provider"],
             registry=r,
+            multiprocess_mode="livemax",
+        )
+        self.worker_segments = Gauge(
+            "riskscreen_worker_segments_scored",
+            "Segments this process ran through the model (with --workers: one series per worker pid; "
+            "unit: segments)",
+            registry=r,
+            multiprocess_mode="all",
         )
         self.segments_scored = Counter(
             "riskscreen_segments_scored", "Segments run through the model (unit: segments)", registry=r
@@ -111,9 +136,23 @@ class Metrics:
             ["outcome"],
             registry=r,
         )
-        self.sink_queue_depth = Gauge("riskscreen_sink_queue_depth", "Results queued for it", registry=r)
-        self.sink_spool_rows = Gauge("riskscreen_sink_spool_rows", "Results in the sink's spool", registry=r)
-        self.sink_up = Gauge("riskscreen_sink_database_up", "1 while its database answers", registry=r)
+        self.sink_queue_depth = Gauge(
+            "riskscreen_sink_queue_depth", "Results queued for it", registry=r, multiprocess_mode="livesum"
+        )
+        self.sink_spool_rows = Gauge(
+            "riskscreen_sink_spool_rows", "Results in the sink's spool", registry=r,
+            multiprocess_mode="livemax",
+        )
+        self.sink_up = Gauge(
+            "riskscreen_sink_database_up", "1 while its database answers", registry=r,
+            multiprocess_mode="livemin",
+        )
 
     def render(self) -> bytes:
+        if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):  # --workers: the sum over all processes
+            from prometheus_client import multiprocess
+
+            registry = CollectorRegistry()
+            multiprocess.MultiProcessCollector(registry)
+            return generate_latest(registry)
         return generate_latest(self.registry)

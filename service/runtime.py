@@ -67,11 +67,14 @@ class Buckets:
 
 
 def _pad_axis(a: np.ndarray, axis: int, size: int) -> np.ndarray:
+    """`a` zero-padded at the end of `axis` to `size` (as np.pad, without its per-call overhead)."""
     if a.shape[axis] == size:
         return a
-    widths = [(0, 0)] * a.ndim
-    widths[axis] = (0, size - a.shape[axis])
-    return np.pad(a, widths)
+    shape = list(a.shape)
+    shape[axis] = size
+    out = np.zeros(shape, dtype=a.dtype)
+    out[tuple(slice(0, k) for k in a.shape)] = a
+    return out
 
 
 def pad_batch(batch: FeatureBatch, b: int, n: int, m: int) -> dict[str, np.ndarray]:
@@ -125,6 +128,7 @@ class ModelRuntime:
         *,
         providers: Sequence[str] = _DEFAULTS.providers,
         intra_op_threads: int = 0,
+        intra_op_spinning: bool = False,
         max_batch_segments: int = _DEFAULTS.max_batch_segments,
         batch_buckets: Sequence[int] = _DEFAULTS.batch_buckets,
         agent_buckets: Sequence[int] = _DEFAULTS.agent_buckets,
@@ -133,7 +137,9 @@ class ModelRuntime:
     ) -> None:
         self.path = Path(path)
         try:
-            model = open_model(self.path, threads=intra_op_threads, providers=providers)
+            # spinning intra-op threads take the CPU the event loop and decoding need on small machines
+            spin = {"session.intra_op.allow_spinning": "1" if intra_op_spinning else "0"}
+            model = open_model(self.path, threads=intra_op_threads, providers=providers, session_config=spin)
         except OnnxModelError as exc:
             raise ModelLoadError(str(exc)) from None
         self.session = model.session

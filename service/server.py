@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import os
 import signal
 import socket
 import threading
@@ -51,9 +52,16 @@ class Running:
     done: asyncio.Event
 
 
-def _bind(host: str, port: int) -> socket.socket:
+def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
+    """The HTTP listening socket; with `reuse_port` (a --workers worker) SO_REUSEPORT, so that
+    every worker has its own socket on the same port and the kernel spreads connections."""
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if reuse_port:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    # accepted connections inherit it: without, a response's body waits behind its headers for the
+    # client's delayed ACK (Nagle), ~40 ms per request on a keep-alive connection
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     try:
         sock.bind((host, port))
     except OSError as exc:
@@ -64,8 +72,17 @@ def _bind(host: str, port: int) -> socket.socket:
     return sock
 
 
-async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: bool = True) -> None:
-    """Run until stopped (signal or `Running.stop.set()`); `on_started(Running)` once ports are bound."""
+async def serve(
+    cfg: ServiceConfig,
+    on_started: Any = None,
+    install_signals: bool = True,
+    reuse_port: bool = False,
+    worker: int | None = None,
+) -> None:
+    """Run until stopped (signal or `Running.stop.set()`); `on_started(Running)` once ports are bound.
+
+    `reuse_port` and `worker` (its index, logged with its pid): one of `--workers N` processes
+    sharing the ports (service/workers.py)."""
     from service.core import ScoringCore, load_maps
     from service.grpc_server import create_grpc_server, set_serving
     from service.http_app import create_app
@@ -77,6 +94,7 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
         cfg.model,
         providers=cfg.providers,
         intra_op_threads=cfg.intra_op_threads,
+        intra_op_spinning=cfg.intra_op_spinning,
         max_batch_segments=cfg.max_batch_segments,
         batch_buckets=cfg.batch_buckets,
         agent_buckets=cfg.agent_buckets,
@@ -92,7 +110,8 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
     core.batcher.start()
     metrics.ready.set(0)
 
-    http_sock = _bind(cfg.host, cfg.http_port)
+    ident = {} if worker is None else {"worker": worker, "pid": os.getpid()}
+    http_sock = _bind(cfg.host, cfg.http_port, reuse_port)
     http_port = http_sock.getsockname()[1]
     ucfg = uvicorn.Config(
         create_app(core),
@@ -104,7 +123,9 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
         **uvicorn_tls(cfg),
     )
     http = _Uvicorn(ucfg)
-    grpc_server, grpc_port, health_servicer = create_grpc_server(core, cfg.host, cfg.grpc_port)
+    grpc_server, grpc_port, health_servicer = create_grpc_server(
+        core, cfg.host, cfg.grpc_port, reuse_port=reuse_port
+    )
     await set_serving(health_servicer, False)
     await grpc_server.start()
     http_task = loop.create_task(http.serve(sockets=[http_sock]), name="riskscreen-http")
@@ -124,6 +145,7 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
         tls=bool(cfg.tls_cert),
         mutual_tls=bool(cfg.tls_client_ca),
         api_keys=bool(cfg.api_keys or cfg.api_keys_file),
+        **ident,
         **runtime.describe(),
     )
     if cfg.host not in ("127.0.0.1", "::1", "localhost") and not (cfg.api_keys or cfg.api_keys_file):
@@ -142,7 +164,7 @@ async def serve(cfg: ServiceConfig, on_started: Any = None, install_signals: boo
             core.ready = True
             metrics.ready.set(1)
             await set_serving(health_servicer, True)
-            log_event("ready", provider=runtime.provider, modes=runtime.num_modes)
+            log_event("ready", provider=runtime.provider, modes=runtime.num_modes, **ident)
         await stop.wait()
     finally:
         await _drain(cfg, core, http, http_task, grpc_server, health_servicer)
@@ -273,7 +295,12 @@ async def _as_coro(fn: Any, *args: Any) -> Any:
     return fn(*args)
 
 
-def run(cfg: ServiceConfig) -> None:
-    """Blocking entry point of `riskscreen serve`."""
+def run(cfg: ServiceConfig) -> int:
+    """Blocking entry point of `riskscreen serve`; the exit code (with --workers: the supervisor's)."""
     configure_logging(cfg.log_level)
+    if cfg.workers > 1:
+        from service.workers import supervise
+
+        return supervise(cfg)
     asyncio.run(serve(cfg))
+    return 0

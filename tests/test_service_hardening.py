@@ -267,7 +267,8 @@ def test_unexpected_errors_are_internal_without_internals_on_both_protocols(serv
     def boom(*args, **kwargs):
         raise RuntimeError("/secret/path/model.onnx exploded")
 
-    monkeypatch.setattr(server.core, "parse", boom)
+    monkeypatch.setattr(server.core, "prepare_request", boom)  # HTTP's way in (fast and reference paths)
+    monkeypatch.setattr(server.core, "prepare_message", boom)  # gRPC's
     r = httpx.post(server.http_url + "/score", json=make_segment("x"), headers={"x-request-id": "rid-500"})
     assert r.status_code == 500 and r.headers["x-request-id"] == "rid-500"
     assert r.json()["code"] == "INTERNAL" and "rid-500" in r.json()["error"]
@@ -423,14 +424,14 @@ def test_health_answers_while_a_large_body_is_being_validated(server, monkeypatc
 
     from service.http_app import OFF_LOOP_BODY_BYTES
 
-    real_parse, entered = server.core.parse, threading.Event()
+    real_prepare, entered = server.core.prepare_request, threading.Event()
 
-    def slow_parse(payload, *args, **kwargs):  # validation that takes a while, holding its thread
+    def slow_prepare(payload, *args, **kwargs):  # validation that takes a while, holding its thread
         entered.set()
         time.sleep(3.0)
-        return real_parse(payload, *args, **kwargs)
+        return real_prepare(payload, *args, **kwargs)
 
-    monkeypatch.setattr(server.core, "parse", slow_parse)
+    monkeypatch.setattr(server.core, "prepare_request", slow_prepare)
     big = make_segment("big", n_agents=1)
     big["map"]["polylines"] = [{"type": "other", "points": [[float(i), 1.0] for i in range(200)]}] * 40
     body = json.dumps(big).encode()
