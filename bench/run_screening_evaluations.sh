@@ -22,8 +22,6 @@ for run in full noattn noconflict full_ft; do
     [ -f "runs/$run/best.pt" ] || { echo "missing runs/$run/best.pt" >&2; exit 2; }
     [ -f "runs/$run/model.onnx" ] || "$RS" export "runs/$run/best.pt" --out "runs/$run/model.onnx" \
         --fit-split "runs/$run/split.json" --cache-dir "$CACHE"
-    [ -f "$OUT/$run.eval.csv" ] || "$RS" evaluate --onnx "runs/$run/model.onnx" --cache-dir "$CACHE" \
-        --split "runs/$run/split.json" --out "$OUT/$run.eval" --num-threads 2
 done
 
 # evaluation 1: held-out recording files, with both ablations as extra columns
@@ -34,6 +32,12 @@ done
 # evaluation 2: the unseen location, screened by the model that never saw it
 "$RS" screen "$DATA/DR_USA_Roundabout_FT" --split runs/full_ft/split.json --model runs/full_ft/model.onnx \
     --cache-dir "$CACHE" -j 2 --out "$OUT/eval2_ranked.parquet" --report docs/screening/eval2
+
+# trajectory and risk metrics of every model on its test files
+for run in full full_ft noattn noconflict; do
+    [ -f "$OUT/$run.eval.csv" ] || "$RS" evaluate --onnx "runs/$run/model.onnx" --cache-dir "$CACHE" \
+        --split "runs/$run/split.json" --out "$OUT/$run.eval" --num-threads 2
+done
 
 # docs/screening/report.md: both reports in one file (figures stay in eval1/ and eval2/)
 .venv/bin/python - <<'PY'
