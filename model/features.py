@@ -321,14 +321,23 @@ def _coordinates_ok(points: np.ndarray, cfg: FeatureConfig) -> bool:
     return bool(np.isfinite(points).all()) and not np.abs(points).max() > cfg.max_coordinate_m
 
 
+class SegmentError(ValueError):
+    """An invalid segment: `field` (e.g. `agents[3].vx[7]`) and `reason` separately, so callers
+    (the service's 422s) need not parse the message, which reads "segment 'id': field: reason"."""
+
+    def __init__(self, segment_id: Any, field: str, reason: str) -> None:
+        super().__init__(f"segment {segment_id!r}: {field}: {reason}")
+        self.segment_id, self.field, self.reason = segment_id, field, reason
+
+
 def validate_segment(segment: Segment, cfg: FeatureConfig) -> ValidatedSegment:
     """Check a segment and return a normalised copy (float64/bool arrays, canonical agent types,
     histories shorter than H left-padded as unobserved), typed ValidatedSegment so that
-    `build_features` does not check it again. Raises ValueError naming the field."""
+    `build_features` does not check it again. Raises SegmentError (a ValueError) naming the field."""
     sid = getattr(segment, "id", "?")
 
-    def fail(field: str, why: str) -> ValueError:
-        return ValueError(f"segment {sid!r}: {field}: {why}")
+    def fail(field: str, why: str) -> SegmentError:
+        return SegmentError(sid, field, why)
 
     if not isinstance(segment.id, str) or not segment.id:
         raise fail("id", "must be a non-empty string")

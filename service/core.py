@@ -11,7 +11,6 @@ import dataclasses
 import json
 import logging
 import math
-import re
 import time
 from pathlib import Path
 from typing import Any
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from model.features import POLYLINE_TYPES, Polyline, Segment, scene_origin, validate_segment
+from model.features import POLYLINE_TYPES, Polyline, Segment, SegmentError, scene_origin, validate_segment
 from service.batcher import Batcher, BatchPolicy, ComputeFailed, DeadlineExceeded, Draining, QueueFull
 from service.config import ServiceConfig
 from service.metrics import Metrics
@@ -99,9 +98,6 @@ def load_maps(folder: str) -> dict[str, MapIndex]:
         maps[m.name] = MapIndex(list(m.polylines))
     log.info(json.dumps({"event": "maps_loaded", "folder": str(path), "maps": sorted(maps)}))
     return maps
-
-
-_FIELD_IN_MESSAGE = re.compile(r"^segment '.*?': ([^:]+): (.*)$", re.S)
 
 
 @dataclasses.dataclass
@@ -258,10 +254,10 @@ class ScoringCore:
         )
         try:
             return validate_segment(raw, self.runtime.feature_config), n
-        except ValueError as exc:
-            m = _FIELD_IN_MESSAGE.match(str(exc))
-            field, msg = (m.group(1), m.group(2)) if m else ("segment", str(exc))
-            raise InputError.one(field_prefix + field, msg) from None
+        except SegmentError as exc:
+            raise InputError.one(field_prefix + exc.field, exc.reason) from None
+        except ValueError as exc:  # not from a named check: the segment as a whole
+            raise InputError.one(field_prefix + "segment", str(exc)) from None
 
     # -- scoring -----------------------------------------------------------------------------
 

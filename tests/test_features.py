@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from model.features import (
     FeatureConfig,
     Polyline,
     Segment,
+    SegmentError,
     build_features,
     build_targets,
     decode_outputs,
@@ -222,8 +224,11 @@ def test_shorter_history_is_left_padded():
 def test_bad_segment_names_the_field(change, field):
     seg = make_segment(np.random.default_rng(7))
     change(seg)
-    with pytest.raises(ValueError, match=field):
+    with pytest.raises(SegmentError, match=field) as info:
         build_features([seg], CFG)
+    assert re.fullmatch(field + r".*", info.value.field)  # the field itself, apart from the reason
+    err = info.value
+    assert err.reason and str(err) == f"segment {seg.id!r}: {err.field}: {err.reason}"
 
 
 def test_too_many_agents_is_rejected():
