@@ -70,10 +70,12 @@ def _build_serve_command():
     for name in knob_names():
         flag = "--" + name.replace("_", "-")
         kind = knob_type(name)
-        decls = [f"{flag}/--no-{name.replace('_', '-')}"] if kind is bool else [flag]
         # the option itself defaults to None (unset: env / --config / ServiceConfig decide), so the
         # help states ServiceConfig's default
         value = getattr(defaults, name)
+        # a switch that is off by default needs no --no- form (and a narrower help column: 80-column
+        # terminals then show each default whole)
+        decls = [f"{flag}/--no-{name.replace('_', '-')}"] if kind is bool and value else [flag]
         if isinstance(value, tuple):
             shown = ",".join(map(str, value))
         else:

@@ -169,7 +169,7 @@ def test_version_and_short_help():
     ("label", "riskscreen label [OPTIONS] PATHS..."),
     ("plot-hist", "riskscreen plot-hist [OPTIONS] PATHS..."),
     ("build-cache", "riskscreen build-cache [OPTIONS] PATHS..."),
-    ("screen", "riskscreen screen [OPTIONS] PATHS..."),
+    ("screen", "riskscreen screen [OPTIONS] [PATHS]..."),  # optional: --from-db lists them
     ("plot-track", "riskscreen plot-track [OPTIONS] RECORDING"),
     ("report", "riskscreen report [OPTIONS] RANKED"),
     ("export", "riskscreen export [OPTIONS] CHECKPOINT"),
