@@ -30,31 +30,10 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from model.features import Segment
+from service.errors import ComputeFailed, DeadlineExceeded, Draining, QueueFull  # noqa: F401 - also exported here
 from service.metrics import Metrics
 
 log = logging.getLogger("riskscreen.service")
-
-
-class QueueFull(Exception):
-    """The queue cannot take the request's segments now (HTTP 503 / RESOURCE_EXHAUSTED): it is
-    full, or its estimated wait is longer than the request's deadline. `retry_after_s`: the
-    estimated time until the queue is answered (None before any measurement)."""
-
-    def __init__(self, message: str, retry_after_s: float | None = None) -> None:
-        super().__init__(message)
-        self.retry_after_s = retry_after_s
-
-
-class Draining(Exception):
-    """The server is shutting down and takes no new work (HTTP 503 / UNAVAILABLE)."""
-
-
-class DeadlineExceeded(Exception):
-    """The request's deadline passed before its segment was computed (HTTP 504 / DEADLINE_EXCEEDED)."""
-
-
-class ComputeFailed(Exception):
-    """The model call for this segment's batch raised (HTTP 500 / INTERNAL); the message says why."""
 
 
 QUEUED, RUNNING, DONE, ABANDONED = "queued", "running", "done", "abandoned"

@@ -21,6 +21,7 @@ from pydantic import ValidationError
 from model.features import POLYLINE_TYPES, Polyline, Segment, SegmentError, scene_origin, validate_segment
 from service.batcher import Batcher, BatchPolicy, ComputeFailed, DeadlineExceeded, Draining, QueueFull
 from service.config import ServiceConfig
+from service.errors import ServiceError
 from service.metrics import Metrics
 from service.runtime import ModelRuntime
 from service.schemas import EXPLANATION_FIELDS, InputLimits, Schemas, build_schemas, error_list
@@ -39,8 +40,11 @@ __all__ = [
 ]
 
 
-class InputError(Exception):
-    """Invalid request content; `errors` = [{"field", "msg", "type"}], the first one in `str()`."""
+class InputError(ServiceError):
+    """Invalid request content (422 / INVALID_ARGUMENT); `errors` = [{"field", "msg", "type"}],
+    the first one in `str()`."""
+
+    http_status, code, rejected_reason = 422, "INVALID_ARGUMENT", "invalid"
 
     def __init__(self, errors: list[dict[str, Any]]) -> None:
         self.errors = errors

@@ -18,7 +18,8 @@ from grpc_reflection.v1alpha import reflection, reflection_pb2, reflection_pb2_g
 
 from service import grpc_stubs
 from service.convert import error_result, scored_to_result
-from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, QueueFull, ScoringCore
+from service.core import InputError, QueueFull, ScoringCore
+from service.errors import MessageTooLarge, ServiceError
 from service.logs import log_request
 from service.security import ApiKeyInterceptor, grpc_credentials, load_api_keys
 
@@ -30,13 +31,6 @@ REQUEST_ID_KEY = "x-request-id"
 REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
 RETRY_AFTER_KEY = "retry-after-s"  # trailing metadata of RESOURCE_EXHAUSTED: the estimated wait, s
 
-_STATUS = {
-    InputError: grpc.StatusCode.INVALID_ARGUMENT,
-    QueueFull: grpc.StatusCode.RESOURCE_EXHAUSTED,
-    Draining: grpc.StatusCode.UNAVAILABLE,
-    DeadlineExceeded: grpc.StatusCode.DEADLINE_EXCEEDED,
-    ComputeFailed: grpc.StatusCode.INTERNAL,
-}
 
 
 def _request_id(context: grpc.aio.ServicerContext) -> str:
@@ -52,12 +46,6 @@ def _deadline(core: ScoringCore, context: grpc.aio.ServicerContext) -> float:
     return core.deadline_from_timeout(default if remaining is None else min(remaining, default))
 
 
-class MessageTooLarge(Exception):
-    """A message over max_payload_bytes (RESOURCE_EXHAUSTED, per stream message where possible)."""
-
-
-_STATUS[MessageTooLarge] = grpc.StatusCode.RESOURCE_EXHAUSTED
-_ANSWERABLE = tuple(_STATUS)
 TRANSPORT_SLACK_BYTES = 1024 * 1024
 
 
@@ -148,8 +136,8 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
             response = pb2.ScoreResponse(
                 results=[scored_to_result(pb2, s, self.core.runtime.version) for s in scored]
             )
-        except _ANSWERABLE as exc:
-            status, message = _STATUS[type(exc)], str(exc)
+        except ServiceError as exc:  # one row of service.errors' table
+            status, message = grpc.StatusCode[exc.code], str(exc)
             if isinstance(exc, InputError):
                 self.core.metrics.rejected_requests.labels("invalid").inc()
             if isinstance(exc, QueueFull) and exc.retry_after_s is not None:
@@ -187,14 +175,14 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
             prepared = self._prepare(message, None)
             scored = await self.core.score_one(prepared, deadline)
             return scored_to_result(pb2, scored, self.core.runtime.version)
-        except _ANSWERABLE as exc:
+        except ServiceError as exc:
             field = exc.field if isinstance(exc, InputError) else ""
             if isinstance(exc, InputError):
                 self.core.metrics.rejected_requests.labels("invalid").inc()
             if isinstance(exc, MessageTooLarge):
                 self.core.metrics.rejected_requests.labels("payload_too_large").inc()
                 segment_id = _leading_id(raw)
-            return error_result(pb2, segment_id, _STATUS[type(exc)].name, str(exc), field)
+            return error_result(pb2, segment_id, exc.code, str(exc), field)
         except Exception:  # noqa: BLE001 - one bad message must not end the stream
             log.exception("unhandled error in a ScoreStream message")
             return error_result(pb2, segment_id, "INTERNAL", "internal error scoring this message")

@@ -26,7 +26,8 @@ from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.requests import ClientDisconnect
 
-from service.core import ComputeFailed, DeadlineExceeded, Draining, InputError, QueueFull, ScoringCore
+from service.core import InputError, ScoringCore
+from service.errors import PayloadTooLarge, ServiceError, WrongContentType
 from service.logs import log_request
 from service.security import API_KEY_HEADER, HTTP_EXEMPT, key_ok, load_api_keys
 
@@ -77,16 +78,8 @@ def _tensor_metadata(t: Any) -> dict[str, Any]:
     }
 
 
-class PayloadTooLarge(Exception):
-    pass
-
-
 class ClientGone(Exception):
     """The HTTP client disconnected before its answer was ready: nothing more is computed."""
-
-
-class WrongContentType(Exception):
-    pass
 
 
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.S)
@@ -385,32 +378,17 @@ def create_app(core: ScoringCore) -> FastAPI:
         except (ClientGone, ClientDisconnect) as exc:
             request.state.error = str(exc) or "the client disconnected while sending the body"
             return Response(status_code=CLIENT_CLOSED)  # nobody reads it; logged and counted as 499
-        except WrongContentType as exc:
+        except ServiceError as exc:  # one row of service.errors' table
             request.state.error = str(exc)
-            core.metrics.rejected_requests.labels("unsupported_media_type").inc()
-            return _error(415, "UNSUPPORTED_MEDIA_TYPE", str(exc), rid)
-        except PayloadTooLarge as exc:
-            request.state.error = str(exc)
-            core.metrics.rejected_requests.labels("payload_too_large").inc()
-            return _error(413, "PAYLOAD_TOO_LARGE", str(exc), rid)
-        except InputError as exc:
-            request.state.error = str(exc)
-            core.metrics.rejected_requests.labels("invalid").inc()
-            return _error(422, "INVALID_ARGUMENT", str(exc), rid, detail=exc.errors)
-        except QueueFull as exc:
-            request.state.error = str(exc)
-            wait = exc.retry_after_s
-            headers = retry_after if wait is None else {"Retry-After": str(max(1, math.ceil(wait)))}
-            return _error(503, "RESOURCE_EXHAUSTED", str(exc), rid, headers=headers)
-        except Draining as exc:
-            request.state.error = str(exc)
-            return _error(503, "UNAVAILABLE", str(exc), rid, headers=retry_after)
-        except DeadlineExceeded as exc:
-            request.state.error = str(exc)
-            return _error(504, "DEADLINE_EXCEEDED", str(exc), rid)
-        except ComputeFailed as exc:
-            request.state.error = str(exc)
-            return _error(500, "INTERNAL", str(exc), rid)
+            if exc.rejected_reason is not None:
+                core.metrics.rejected_requests.labels(exc.rejected_reason).inc()
+            headers = None
+            if exc.retry_after_s is not None:
+                headers = {"Retry-After": str(max(1, math.ceil(exc.retry_after_s)))}
+            elif exc.retry_hint:
+                headers = retry_after
+            return _error(exc.http_status, exc.code, str(exc), rid, headers=headers,
+                          detail=exc.errors if isinstance(exc, InputError) else None)
         results = [core.result_json(s) for s in scored]
         return Response(
             dump_json(results if isinstance(payload, list) else results[0]), media_type="application/json"

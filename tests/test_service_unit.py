@@ -434,3 +434,20 @@ def test_before_warm_up_ends_live_is_200_ready_503_and_work_is_refused(test_mode
         scored.status_code == 503 and scored.json()["code"] == "UNAVAILABLE" and "warming up" in scored.text
     )
     assert ready_after.status_code == 200 and ok.status_code == 200 and ok.json()["id"] == "later"
+
+
+def test_the_error_table_gives_every_answered_error_one_http_status_and_one_grpc_code():
+    import grpc
+
+    from service import errors
+    from service.core import InputError
+
+    table = [c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, errors.ServiceError)]
+    table.append(InputError)
+    for cls in table:
+        assert 400 <= cls.http_status <= 599, cls
+        if cls not in (errors.PayloadTooLarge, errors.WrongContentType):  # HTTP-only conditions
+            assert cls.code in grpc.StatusCode.__members__, cls
+    assert (InputError.http_status, InputError.code) == (422, "INVALID_ARGUMENT")
+    assert (errors.QueueFull.http_status, errors.QueueFull.code) == (503, "RESOURCE_EXHAUSTED")
+    assert errors.QueueFull("full", 2.5).retry_after_s == 2.5 and errors.Draining("x").retry_after_s is None
