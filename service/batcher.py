@@ -30,7 +30,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from model.features import Segment
-from service.errors import ComputeFailed, DeadlineExceeded, Draining, QueueFull  # noqa: F401 - also exported here
+from service.errors import ComputeFailed, DeadlineExceeded, Draining, QueueFull
 from service.metrics import Metrics
 
 log = logging.getLogger("riskscreen.service")

@@ -19,9 +19,9 @@ import numpy as np
 from pydantic import ValidationError
 
 from model.features import POLYLINE_TYPES, Polyline, Segment, SegmentError, scene_origin, validate_segment
-from service.batcher import Batcher, BatchPolicy, ComputeFailed, DeadlineExceeded, Draining, QueueFull
+from service.batcher import Batcher, BatchPolicy
 from service.config import ServiceConfig
-from service.errors import ServiceError
+from service.errors import ComputeFailed, DeadlineExceeded, Draining, QueueFull, ServiceError
 from service.metrics import Metrics
 from service.runtime import ModelRuntime
 from service.schemas import EXPLANATION_FIELDS, InputLimits, Schemas, build_schemas, error_list
@@ -47,7 +47,7 @@ class InputError(ServiceError):
     http_status, code, rejected_reason = 422, "INVALID_ARGUMENT", "invalid"
 
     def __init__(self, errors: list[dict[str, Any]]) -> None:
-        self.errors = errors
+        self.errors = self.detail = errors
         first = errors[0] if errors else {"field": "body", "msg": "invalid request"}
         super().__init__(f"{first['field']}: {first['msg']}")
 

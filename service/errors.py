@@ -25,6 +25,7 @@ class ServiceError(Exception):
     rejected_reason: str | None = None  # riskscreen_rejected_requests_total{reason} when refused unqueued
     retry_after_s: float | None = None  # the client may retry after this long (HTTP Retry-After)
     retry_hint: bool = False  # answer HTTP with the configured Retry-After when retry_after_s is None
+    detail: list[dict] | None = None  # per-field errors of the JSON error body (InputError's)
 
 
 class PayloadTooLarge(ServiceError):

@@ -387,8 +387,7 @@ def create_app(core: ScoringCore) -> FastAPI:
                 headers = {"Retry-After": str(max(1, math.ceil(exc.retry_after_s)))}
             elif exc.retry_hint:
                 headers = retry_after
-            return _error(exc.http_status, exc.code, str(exc), rid, headers=headers,
-                          detail=exc.errors if isinstance(exc, InputError) else None)
+            return _error(exc.http_status, exc.code, str(exc), rid, headers=headers, detail=exc.detail)
         results = [core.result_json(s) for s in scored]
         return Response(
             dump_json(results if isinstance(payload, list) else results[0]), media_type="application/json"

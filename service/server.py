@@ -26,6 +26,7 @@ from service.config import ServiceConfig
 from service.logs import configure_logging, log_event
 from service.metrics import Metrics
 from service.security import uvicorn_tls
+from service.sockets import bound_socket
 
 STOP_POLL_S = 0.02
 FINAL_SEND_GRACE_S = 2.0
@@ -55,18 +56,10 @@ class Running:
 def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
     """The HTTP listening socket; with `reuse_port` (a --workers worker) SO_REUSEPORT, so that
     every worker has its own socket on the same port and the kernel spreads connections."""
-    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    if reuse_port:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    sock = bound_socket(host, port, reuse_port=reuse_port, what="the HTTP port ")
     # accepted connections inherit it: without, a response's body waits behind its headers for the
     # client's delayed ACK (Nagle), ~40 ms per request on a keep-alive connection
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        raise OSError(f"cannot bind the HTTP port {host}:{port}: {exc}") from None
     sock.listen(2048)
     sock.setblocking(False)
     return sock

@@ -33,6 +33,7 @@ from typing import Any
 
 from service.config import ServiceConfig
 from service.logs import configure_logging, log_event
+from service.sockets import bound_socket
 
 CONFIG_ENV = "RISKSCREEN_WORKER_CONFIG"
 INDEX_ENV = "RISKSCREEN_WORKER_INDEX"
@@ -49,15 +50,7 @@ def reserve_port(host: str, port: int) -> socket.socket:
     accepts connections is refused instead."""
     if port and _accepts(host, port):
         raise OSError(f"cannot bind {host}:{port}: another server is listening there")
-    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        raise OSError(f"cannot bind {host}:{port}: {exc}") from None
-    return sock
+    return bound_socket(host, port, reuse_port=True, what="")
 
 
 def _accepts(host: str, port: int) -> bool:

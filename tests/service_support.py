@@ -305,3 +305,35 @@ def real_segments(recording_path: Path, limit: int, maps_dir: Path | None = None
     windows = windows_from_recording(rec, labels, FeatureConfig(), map_data)
     step = max(1, len(windows) // limit)
     return [segment_to_json(w.segment) for w in windows[::step][:limit]]
+
+
+class OpenStream:
+    """A ScoreStream kept open from a test: `put(segment)` sends a message whenever the test wants,
+    `close()` ends the client's side; `collect()` (run it in a thread) reads every result and
+    returns (results, final status name: "OK" or the ScoringError's code)."""
+
+    def __init__(self, target: str) -> None:
+        import queue
+
+        self.target = target
+        self._outbox: queue.Queue = queue.Queue()
+
+    def put(self, segment: Any) -> None:
+        self._outbox.put(segment)
+
+    def close(self) -> None:
+        self._outbox.put(None)
+
+    def _messages(self):
+        while (item := self._outbox.get()) is not None:
+            yield item
+
+    def collect(self) -> tuple[list[dict[str, Any]], str]:
+        from service.client import GrpcClient, ScoringError
+
+        got: list[dict[str, Any]] = []
+        try:
+            got.extend(GrpcClient(self.target).stream(self._messages()))
+        except ScoringError as exc:
+            return got, exc.code
+        return got, "OK"

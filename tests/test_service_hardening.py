@@ -11,7 +11,7 @@ import time
 
 import httpx
 import pytest
-from service_support import build_test_model, make_segment, server_handle
+from service_support import OpenStream, build_test_model, make_segment, server_handle
 
 from service.client import HttpClient
 
@@ -293,10 +293,7 @@ def test_unexpected_errors_are_internal_without_internals_on_both_protocols(serv
 
 
 def test_drain_refuses_new_work_answers_owed_stream_results_then_ends_streams_unavailable(model_path):
-    import queue
     import threading
-
-    from service.client import ScoringError
 
     release, entered = threading.Event(), threading.Event()
     handle = server_handle(model_path, **FAST).start()
@@ -309,23 +306,11 @@ def test_drain_refuses_new_work_answers_owed_stream_results_then_ends_streams_un
             return real_score(segments, top_k)
 
         handle.core.runtime.score = held_score
-        outbox: queue.Queue = queue.Queue()
-
-        def messages():
-            while (item := outbox.get()) is not None:
-                yield item
-
-        def collect():
-            got = []
-            try:
-                got.extend(GrpcClient(handle.grpc_target).stream(messages()))
-            except ScoringError as exc:
-                return got, exc.code
-            return got, "OK"
+        opened = OpenStream(handle.grpc_target)
 
         pool = concurrent.futures.ThreadPoolExecutor(2)
-        outbox.put(make_segment("owed"))
-        stream = pool.submit(collect)
+        opened.put(make_segment("owed"))
+        stream = pool.submit(opened.collect)
         assert entered.wait(20), "the stream's segment never reached the model"
         stopper = pool.submit(handle.stop, 30)
         _wait_for(lambda: handle.core.draining, what="draining")
@@ -339,7 +324,7 @@ def test_drain_refuses_new_work_answers_owed_stream_results_then_ends_streams_un
         assert time.monotonic() - t0 < 8.0  # not the drain grace: the idle stream was ended
         assert [r["id"] for r in streamed] == ["owed"] and "error" not in streamed[0]
         assert code == "UNAVAILABLE"
-        outbox.put(None)
+        opened.close()
         pool.shutdown(wait=False)
     finally:
         release.set()

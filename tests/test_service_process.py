@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import os
-import queue
 import signal
 import subprocess
 import sys
@@ -15,9 +14,9 @@ import grpc
 import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from service_support import REPO, ServerProcess, build_test_model, make_segment
+from service_support import REPO, OpenStream, ServerProcess, build_test_model, make_segment
 
-from service.client import GrpcClient, HttpClient, ScoringError
+from service.client import GrpcClient, HttpClient
 
 SMALL = [
     "--http-port",
@@ -72,23 +71,11 @@ def test_sigterm_answers_all_queued_work_then_exits(model_path):
             for i in range(2)
         ]
         # an open stream: two messages before SIGTERM, one after it (answered UNAVAILABLE)
-        outbox: queue.Queue = queue.Queue()
+        opened = OpenStream(server.grpc_target)
 
-        def messages():
-            while (item := outbox.get()) is not None:
-                yield item
-
-        def collect():
-            got = []
-            try:
-                got.extend(GrpcClient(server.grpc_target).stream(messages()))
-            except ScoringError as exc:
-                return got, exc.code
-            return got, "OK"
-
-        outbox.put(make_segment("st0"))
-        outbox.put(make_segment("st1"))
-        stream = pool.submit(collect)
+        opened.put(make_segment("st0"))
+        opened.put(make_segment("st1"))
+        stream = pool.submit(opened.collect)
         queued = 1 + 2 + 3 + 2 + 2
         end = time.monotonic() + 30
         while _queue_depth(server.http_url) < queued:
@@ -114,7 +101,7 @@ def test_sigterm_answers_all_queued_work_then_exits(model_path):
         streamed, code = stream.result(30)
         assert [r["id"] for r in streamed] == ["st0", "st1"] and not any("error" in r for r in streamed)
         assert code == "UNAVAILABLE"
-        outbox.put(None)
+        opened.close()
         assert server.wait_exit(30) == 0
         channel.close()
         stopped = server.wait_event("stopped", 5)
@@ -156,23 +143,11 @@ def test_sigterm_with_an_open_idle_stream_exits_within_seconds(model_path):
     server = ServerProcess(["--model", str(model_path), *SMALL])  # default drain grace (20 s)
     try:
         server.wait_ready()
-        outbox: queue.Queue = queue.Queue()
-
-        def messages():
-            while (item := outbox.get()) is not None:
-                yield item
-
-        def collect():
-            got = []
-            try:
-                got.extend(GrpcClient(server.grpc_target).stream(messages()))
-            except ScoringError as exc:
-                return got, exc.code
-            return got, "OK"
+        opened = OpenStream(server.grpc_target)
 
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
-            outbox.put(make_segment("idle-0"))
-            stream = pool.submit(collect)
+            opened.put(make_segment("idle-0"))
+            stream = pool.submit(opened.collect)
             end = time.monotonic() + 30
             while _scored(server) < 1:
                 assert time.monotonic() < end, "the stream's first message was never scored"
@@ -182,7 +157,7 @@ def test_sigterm_with_an_open_idle_stream_exits_within_seconds(model_path):
             streamed, code = stream.result(15)
             assert server.wait_exit(15) == 0
             assert time.monotonic() - t0 < 8.0  # far below the 20 s grace: nothing was queued
-            outbox.put(None)
+            opened.close()
         assert [r["id"] for r in streamed] == ["idle-0"] and code == "UNAVAILABLE"
     finally:
         server.kill()
