@@ -35,8 +35,8 @@ done
 
 # trajectory and risk metrics of every model on its test files
 for run in full full_ft noattn noconflict; do
-    [ -f "$OUT/$run.eval.csv" ] || "$RS" evaluate --onnx "runs/$run/model.onnx" --cache-dir "$CACHE" \
-        --split "runs/$run/split.json" --out "$OUT/$run.eval" --num-threads 2
+    [ -f "$OUT/$run.csv" ] || "$RS" evaluate --onnx "runs/$run/model.onnx" --cache-dir "$CACHE" \
+        --split "runs/$run/split.json" --out "$OUT/$run" --num-threads 2  # writes $run.csv and .md
 done
 
 # docs/screening/report.md: both reports in one file (figures stay in eval1/ and eval2/)
