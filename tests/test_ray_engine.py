@@ -238,6 +238,7 @@ def test_screen_on_ray_matches_local_with_a_killed_actor_and_a_bad_file(ray_sess
     from training.screen import (
         OnnxScreener,
         ScreenConfig,
+        in_batch_order,
         iter_shard_windows,
         rank_columns,
         screen_windows,
@@ -248,7 +249,8 @@ def test_screen_on_ray_matches_local_with_a_killed_actor_and_a_bad_file(ray_sess
     cfg = ScreenConfig(batch_size=BATCH)
     model = OnnxScreener(tiny_model, cfg)
     shards = window_shards(sorted(good), local_cache, model.feature_cfg, progress=False)
-    per_file = [screen_windows(iter_shard_windows([shard]), model, cfg=cfg) for shard in shards]
+    per_file = [screen_windows(in_batch_order(list(iter_shard_windows([shard]))), model, cfg=cfg)
+                for shard in shards]
     local = rank_columns({k: np.concatenate([c[k] for c in per_file]) for k in per_file[0]})
     assert len(local["score"]) == 18  # batches per file, as `riskscreen screen` cuts them
 

@@ -266,3 +266,32 @@ def test_versus_best_baseline_picks_the_best_per_metric_and_applies_the_bar():
     assert rows["AP"][2:] == ["1/TTC 0.130", "1.5 x best = 0.195", "met"]
     assert rows["P@100"][2:] == ["PODAR 0.450", "best = 0.450", "not met"]
     assert versus_best_baseline({"score": summaries["score"]}, {}) == []  # no baseline screened
+
+
+def test_batch_order_groups_shapes_and_changes_no_score(tiny_model):
+    """Windows batched by shape (`in_batch_order`) pad fewer agent rows than in file order and score
+    the same within float rounding (padding is masked), each window keeping its own row."""
+    from synthetic_windows import synthetic_windows
+
+    from training.screen import EVIDENCE, OnnxScreener, ScreenConfig, in_batch_order, screen_windows
+
+    windows = [w for w in synthetic_windows(40, seed=3) if w.num_agents >= 2]
+    counts = [w.num_agents for w in windows]
+    assert len(set(counts)) > 1  # the check needs windows of different sizes
+    cfg = ScreenConfig(batch_size=4)
+    scorer = OnnxScreener(tiny_model, cfg)
+    ordered = in_batch_order(windows)
+    assert sorted(map(id, ordered)) == sorted(map(id, windows))
+    assert [w.num_agents for w in ordered] == sorted(counts)
+
+    def padded_rows(ws):
+        return sum(len(b) * max(w.num_agents for w in b) for b in (ws[i:i + 4] for i in range(0, len(ws), 4)))
+
+    assert padded_rows(ordered) < padded_rows(windows)
+    plain = screen_windows(windows, scorer, cfg=cfg)
+    grouped = screen_windows(ordered, scorer, cfg=cfg)
+    position = {id(w): i for i, w in enumerate(ordered)}
+    rows = [position[id(w)] for w in windows]  # screen_windows keeps its input order
+    for name in ("score", "conflict_probability", *EVIDENCE):
+        np.testing.assert_allclose(grouped[name][rows], plain[name], rtol=1e-6, atol=1e-7, err_msg=name)
+    assert list(grouped["label"][rows]) == list(plain["label"])

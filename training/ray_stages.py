@@ -122,7 +122,8 @@ def _kept(name: str, keep_names: set[str] | None) -> bool:
 
 
 class PrepareWindowsTask:
-    """Step 1 for one recording file: its shard (reused or built) and the kept window indices."""
+    """Step 1 for one recording file: its shard (reused or built) and the kept window indices, in
+    batching order (`training.screen.shape_order`)."""
 
     def __init__(self, cache_dir: Path, feature_cfg, maps_dir=None, labels_table=None,
                  keep_names: set[str] | None = None) -> None:
@@ -131,16 +132,15 @@ class PrepareWindowsTask:
         self.keep_names = None if keep_names is None else set(keep_names)
 
     def __call__(self, path: Path) -> dict[str, Any]:
-        from training.screen import window_shards
+        from training.screen import shape_order, window_shards
 
         cache_dir, feature_cfg, maps_dir, labels = self.args
         [(shard, n)] = window_shards([path], cache_dir, feature_cfg, maps_dir=maps_dir, labels_table=labels,
                                      workers=1, progress=False)
-        if self.keep_names is None:
-            indices = list(range(n))
-        else:
-            with np.load(shard, allow_pickle=False) as z:
-                indices = [i for i, r in enumerate(z["recording"].tolist()) if _kept(r, self.keep_names)]
+        with np.load(shard, allow_pickle=False) as z:
+            kept = np.array([_kept(r, self.keep_names) for r in z["recording"].tolist()], dtype=bool)
+            agents, polylines = z["num_agents"][kept], z["poly_count"][kept]
+        indices = np.flatnonzero(kept)[shape_order(agents, polylines)].tolist()  # as screen_shard batches
         return {"rows": len(indices), "output": str(shard), "indices": indices}
 
 

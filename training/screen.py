@@ -303,6 +303,21 @@ def iter_shard_windows(shards: Iterable[tuple[Path, int]],
                 yield w
 
 
+def shape_order(num_agents: Sequence[int], num_polylines: Sequence[int]) -> np.ndarray:
+    """The order in which a shard's windows are batched: by agent count, then polyline count
+    (stable). A batch pads to its largest window and the network's cost grows with the agent pairs,
+    so neighbours in time (whose agent counts differ) cost more together than sorted ones (about
+    20% of onnxruntime's time on real shards, bench/profile_screen.py). The local path
+    (`screen_shard`) and Ray (`ray_stages.PrepareWindowsTask`) both use it, so their batches agree."""
+    return np.lexsort((np.asarray(num_polylines, dtype=np.int64), np.asarray(num_agents, dtype=np.int64)))
+
+
+def in_batch_order(windows: Sequence[Any]) -> list[Any]:
+    """`windows` in `shape_order` (how `screen_shard` batches one shard's windows)."""
+    order = shape_order([w.num_agents for w in windows], [len(w.segment.polylines) for w in windows])
+    return [windows[i] for i in order]
+
+
 def _batches(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
     batch: list[Any] = []
     for it in items:
@@ -388,7 +403,7 @@ def screen_shard(shard: str | Path) -> tuple[dict[str, np.ndarray], int]:
     job: ScreenJob = _WORKER["job"]
     model = _WORKER["model"]
     before = model.rejected
-    windows = [w for w in load_shard(shard) if _keep(job, w.recording)]
+    windows = in_batch_order([w for w in load_shard(shard) if _keep(job, w.recording)])
     cols = screen_windows(windows, model, _WORKER["extra"], job.cfg)
     return cols, model.rejected - before
 
