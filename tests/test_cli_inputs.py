@@ -173,6 +173,7 @@ def test_version_and_short_help():
     ("plot-track", "riskscreen plot-track [OPTIONS] RECORDING"),
     ("report", "riskscreen report [OPTIONS] RANKED"),
     ("export", "riskscreen export [OPTIONS] CHECKPOINT"),
+    ("precision", "riskscreen precision [OPTIONS] MODEL"),
 ])
 def test_usage_lines_name_the_arguments_plainly(command, usage):
     out = " ".join(run(command, "--help").output.split())

@@ -1,4 +1,4 @@
-"""`riskscreen train`, `riskscreen evaluate`, `riskscreen export`: the predictor's commands.
+"""`riskscreen train`, `evaluate`, `export`, `precision`: the predictor's commands.
 
 torch, onnx and onnxruntime are imported inside the command functions (fast `--help`, and the
 service never pulls them in through the CLI registry).
@@ -257,8 +257,28 @@ def export_command(
     typer.echo(f"wrote {path} (sha256 {sha256_file(path)}) and its model card")
 
 
+def precision_command(
+    model: Path = typer.Argument(..., help="An exported model (.onnx).", metavar="MODEL"),
+    out: Path = typer.Option(..., "--out", "-o", help="ONNX file to write."),
+    precision: str = typer.Option("fp16", "--precision", help="fp16 (weights and activations; for a "
+                                  "GPU: slower on these CPUs) or int8 (dynamic quantisation of the "
+                                  "weights; no faster here). Accuracy and speed: bench/bench_precision.py."),
+) -> None:
+    """Write a reduced-precision copy of an exported model (float32 inputs and outputs, metadata kept)."""
+    from model.precision import PRECISIONS, convert
+
+    if precision not in PRECISIONS:
+        raise fail(f"--precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")
+    try:
+        path = convert(model, out, precision)
+    except (FileNotFoundError, ValueError) as exc:
+        raise fail(str(exc)) from None
+    typer.echo(f"wrote {path} ({precision}, {path.stat().st_size / 1e6:.2f} MB)")
+
+
 def register(app: typer.Typer) -> None:
     """Add this stage's commands to the `riskscreen` app."""
     app.command("train")(train_command)
     app.command("evaluate")(evaluate_command)
     app.command("export")(export_command)
+    app.command("precision")(precision_command)
