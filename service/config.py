@@ -22,6 +22,7 @@ BUNDLED_MODEL_PATH = REPO_ROOT / "model" / "bundled" / "riskscreen-small.onnx"
 """The model `riskscreen serve` serves when no --model is given (the one place for this path)."""
 
 ENV_PREFIX = "RISKSCREEN_"
+IO_BINDING_MODES = ("auto", "on", "off")
 
 
 def _knob(default: Any, help: str, **kw: Any) -> Any:
@@ -77,6 +78,10 @@ class ServiceConfig:
         False, "let onnxruntime's intra-op threads spin-wait between operators (off: they sleep, leaving "
         "the CPU to the event loop; spinning is faster only on otherwise idle cores)"
     )
+    io_binding: str = _knob(
+        "auto", "bind model inputs and outputs through onnxruntime IO binding: auto (on with a GPU "
+        "provider, off on the CPU, where it gains nothing), on, off"
+    )
     warmup: bool = _knob(True, "run every shape bucket once before reporting ready")
     drain_grace_s: float = _knob(
         20.0, "s after SIGTERM to answer queued work before exiting anyway (idle streams end at once)"
@@ -129,6 +134,9 @@ class ServiceConfig:
                 raise ConfigError(f"{name} must hold positive sizes, got {getattr(self, name)}")
         if not self.providers:
             raise ConfigError("providers must name at least one onnxruntime execution provider")
+        if self.io_binding not in IO_BINDING_MODES:
+            raise ConfigError(f"io_binding must be one of {', '.join(IO_BINDING_MODES)}, "
+                              f"got {self.io_binding!r}")
         if bool(self.tls_cert) != bool(self.tls_key):
             raise ConfigError("tls_cert and tls_key must be given together")
         if self.tls_client_ca and not self.tls_cert:

@@ -129,6 +129,7 @@ class ModelRuntime:
         providers: Sequence[str] = _DEFAULTS.providers,
         intra_op_threads: int = 0,
         intra_op_spinning: bool = False,
+        io_binding: str = _DEFAULTS.io_binding,
         max_batch_segments: int = _DEFAULTS.max_batch_segments,
         batch_buckets: Sequence[int] = _DEFAULTS.batch_buckets,
         agent_buckets: Sequence[int] = _DEFAULTS.agent_buckets,
@@ -144,6 +145,10 @@ class ModelRuntime:
             raise ModelLoadError(str(exc)) from None
         self.session = model.session
         self.provider = self.session.get_providers()[0]
+        # IO binding lets a GPU provider copy the inputs and outputs once per call without
+        # onnxruntime's per-run feed/fetch bookkeeping; on the CPU provider it is the same work
+        on_gpu = self.provider != "CPUExecutionProvider"
+        self.io_binding = io_binding == "on" or (io_binding == "auto" and on_gpu)
         inputs = {i.name for i in self.session.get_inputs()}
         outputs = [o.name for o in self.session.get_outputs()]
         if inputs != set(FEATURE_NAMES) or set(REQUIRED_OUTPUT_NAMES) - set(outputs):
@@ -175,6 +180,7 @@ class ModelRuntime:
             "sha256": self.sha256,
             "path": str(self.path),
             "provider": self.provider,
+            "io_binding": self.io_binding,
             "preset": self.metadata.get("preset", ""),
             "modes": self.num_modes,
             "future_steps": self.feature_config.future,
@@ -182,8 +188,16 @@ class ModelRuntime:
         }
 
     def run(self, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        values = self.session.run(self.output_names, {n: features[n] for n in FEATURE_NAMES})
-        return dict(zip(self.output_names, values, strict=True))
+        if not self.io_binding:
+            values = self.session.run(self.output_names, {n: features[n] for n in FEATURE_NAMES})
+            return dict(zip(self.output_names, values, strict=True))
+        binding = self.session.io_binding()
+        for name in FEATURE_NAMES:  # host arrays; the provider copies them to its device
+            binding.bind_cpu_input(name, np.ascontiguousarray(features[name]))
+        for name in self.output_names:  # the decoder reads the outputs on the host
+            binding.bind_output(name, "cpu")
+        self.session.run_with_iobinding(binding)
+        return dict(zip(self.output_names, binding.copy_outputs_to_cpu(), strict=True))
 
     def warm_up(self) -> int:
         """Run every bucket shape once (so none is planned on a live request); returns how many."""

@@ -88,6 +88,7 @@ async def serve(
         providers=cfg.providers,
         intra_op_threads=cfg.intra_op_threads,
         intra_op_spinning=cfg.intra_op_spinning,
+        io_binding=cfg.io_binding,
         max_batch_segments=cfg.max_batch_segments,
         batch_buckets=cfg.batch_buckets,
         agent_buckets=cfg.agent_buckets,

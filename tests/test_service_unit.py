@@ -60,6 +60,7 @@ def test_every_knob_has_an_env_var():
         ({"RISKSCREEN_MAX_BATCH_SEGMENTS": "0"}, "max_batch_segments"),
         ({"RISKSCREEN_GRPC_PORT": "70000"}, "grpc_port"),
         ({"RISKSCREEN_WARMUP": "maybe"}, "warmup"),
+        ({"RISKSCREEN_IO_BINDING": "sometimes"}, "io_binding"),
     ],
 )
 def test_bad_config_values_name_the_knob(env, needle):
@@ -130,6 +131,25 @@ def test_padded_bucketed_scoring_equals_unpadded_direct_call(test_model):
             np.testing.assert_allclose(a["trajectories"], b["trajectories"], rtol=1e-6, atol=1e-6)
             np.testing.assert_allclose(a["risk"], b["risk"], rtol=1e-6)
             np.testing.assert_allclose(a["probabilities"], b["probabilities"], rtol=1e-6)
+
+
+def test_io_binding_gives_the_plain_run_outputs(test_model):
+    """The IO-binding path (the default on a GPU provider) returns exactly what session.run returns;
+    on the CPU provider `auto` leaves it off. (Checked here on the CPU: no GPU in CI.)"""
+    from service.runtime import dummy_features
+
+    plain = ModelRuntime(test_model, providers=("CPUExecutionProvider",))
+    bound = ModelRuntime(test_model, providers=("CPUExecutionProvider",), io_binding="on")
+    assert not plain.io_binding and bound.io_binding and bound.describe()["io_binding"] is True
+    feeds = dummy_features(plain.feature_config, 2, 4, 8)
+    feeds["agent_hist"] = np.random.default_rng(1).normal(0, 1, feeds["agent_hist"].shape).astype(np.float32)
+    feeds["agent_hist"] = feeds["agent_hist"][:, :, ::-1]  # a non-contiguous view must bind too
+    a, b = plain.run(feeds), bound.run(feeds)
+    assert list(a) == list(b)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    _, segs = _segments(3)
+    assert [r["score"] for r in plain.score(segs, 2)] == [r["score"] for r in bound.score(segs, 2)]
 
 
 def test_pad_batch_repeats_row_zero_and_masks_extra_rows(test_model):
