@@ -31,7 +31,8 @@ Scenario aggregation of the model (`ScreenConfig.aggregation`):
   `max` (= `model_risk`), `mean`, `topk-mean` (mean of the `top_k_agents` largest peaks).
 
 Streaming: windows are scored shard by shard (in `workers` processes, one onnxruntime session per
-model per process) and each shard's rows are appended to a temporary Parquet file as they come;
+model per process; within a shard, windows of similar shape are batched together, `shape_order`)
+and each shard's rows are appended to a temporary Parquet file as they come;
 only the final sort by score reads the (columnar, compact) table back. `screen_stream` yields the
 per-shard row batches, so other sinks (a database, Ray) consume the same rows.
 """
