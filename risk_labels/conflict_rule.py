@@ -158,6 +158,35 @@ def vehicle_pairs(tracks: WindowTracks, cfg: ConflictConfig) -> tuple[np.ndarray
     return idx[i], idx[j]
 
 
+def _boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon: float) -> np.ndarray:
+    """(P,) False for pairs whose centres can never come within the two circumradii at any
+    future frame within the horizon: a conservative cull of `pair_frame_ttc`'s per-frame test.
+
+    At frame f agent a's centre moves along x[a, f] + vx[a, f] t, t in [0, horizon], inside the
+    box spanned by its positions at t = 0 and t = horizon, so over all its observed frames it
+    stays inside one axis-aligned box. Two centres at the same t lie in their own boxes, so their
+    distance is at least the gap between the boxes; a pair whose gap exceeds the reach sum (with
+    a margin far above rounding) fails the per-frame test at every frame. NaN keeps the pair.
+    """
+    if i.size == 0 or x.shape[1] == 0:
+        return np.zeros(i.shape, dtype=bool)
+    ex, ey = x + vx * horizon, y + vy * horizon
+    with np.errstate(invalid="ignore"):
+        lox = np.where(valid, np.minimum(x, ex), np.inf).min(axis=1)
+        hix = np.where(valid, np.maximum(x, ex), -np.inf).max(axis=1)
+        loy = np.where(valid, np.minimum(y, ey), np.inf).min(axis=1)
+        hiy = np.where(valid, np.maximum(y, ey), -np.inf).max(axis=1)
+        seen = valid.any(axis=1)
+        scale = np.where(seen, np.maximum(np.maximum(np.abs(lox), np.abs(hix)),
+                                          np.maximum(np.abs(loy), np.abs(hiy))), 0.0)
+        margin = 1e-6 * (1.0 + np.maximum(scale[i], scale[j]))  # m, >> rounding of the test's arithmetic
+        gx = np.maximum(np.maximum(lox[j] - hix[i], lox[i] - hix[j]) - margin, 0.0)
+        gy = np.maximum(np.maximum(loy[j] - hiy[i], loy[i] - hiy[j]) - margin, 0.0)
+        r = reach[i] + reach[j]
+        far = gx * gx + gy * gy > r * r * (1.0 + 1e-9) + 1e-9
+    return ~far & seen[i] & seen[j]
+
+
 def pair_frame_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: ConflictConfig) -> np.ndarray:
     """(P, F) TTC of each pair at each future frame (s), inf where not computed: a frame where either
     is unobserved, a parallel sideswipe, or a pair that cannot meet within the horizon.
@@ -174,17 +203,21 @@ def pair_frame_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: Conf
     psi, valid = np.asarray(tracks.psi)[:, sl], np.asarray(tracks.valid)[:, sl]
     length, width = np.asarray(tracks.length), np.asarray(tracks.width)
     reach = np.hypot(length, width) / 2
-    ok = valid[i] & valid[j]
-    dx, dy = x[j] - x[i], y[j] - y[i]
-    dvx, dvy = vx[j] - vx[i], vy[j] - vy[i]
+    i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
+    ttc = np.full((i.size, x.shape[1]), np.inf)
+    rows = np.flatnonzero(_boxes_may_meet(x, y, vx, vy, valid, reach, i, j, cfg.ttc_horizon_s))
+    ii, jj = i[rows], j[rows]
+    ok = valid[ii] & valid[jj]
+    dx, dy = x[jj] - x[ii], y[jj] - y[ii]
+    dvx, dvy = vx[jj] - vx[ii], vy[jj] - vy[ii]
     dv2 = dvx * dvx + dvy * dvy
     t_near = np.clip(-(dx * dvx + dy * dvy) / np.maximum(dv2, 1e-12), 0.0, cfg.ttc_horizon_s)
     cx, cy = dx + dvx * t_near, dy + dvy * t_near
-    r = (reach[i] + reach[j])[:, None]
+    r = (reach[ii] + reach[jj])[:, None]
     ok &= cx * cx + cy * cy <= r * r * (1.0 + 1e-9) + 1e-9
-    ttc = np.full(ok.shape, np.inf)
     p, f = np.nonzero(ok)
     if p.size:
+        p = rows[p]
         a, b = i[p], j[p]
         side = parallel_sideswipe(x[a, f], y[a, f], psi[a, f], width[a], x[b, f], y[b, f], psi[b, f],
                                   width[b], cfg.parallel_heading_deg)

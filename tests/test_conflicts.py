@@ -6,7 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from fast_path_reference import pair_frame_ttc_reference
 
+from risk_labels.conflict_rule import _boxes_may_meet, pair_frame_ttc
 from training.conflicts import (
     ConflictConfig,
     WindowTracks,
@@ -220,3 +222,75 @@ def test_fast_equals_reference_on_real_windows(gl_recording_path):
         _both(tracks)
         checked += len(ag) >= 2
     assert checked >= 10  # enough multi-agent windows were compared
+
+
+# --- the swept-box pre-cull of pair_frame_ttc only skips work: exactly the old per-frame TTC ---
+
+
+def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    i, j = np.triu_indices(n, k=1)
+    return i.astype(np.int64), j.astype(np.int64)
+
+
+@pytest.mark.parametrize("horizon", [10.0, 4.0, 0.5])
+@pytest.mark.parametrize("seed", range(8))
+def test_pair_frame_ttc_equals_the_unculled_reference_on_random_windows(seed, horizon):
+
+    tracks = _random_tracks(100 + seed, 14)
+    cfg = ConflictConfig(ttc_horizon_s=horizon)
+    i, j = _all_pairs(14)
+    fast, ref = pair_frame_ttc(tracks, i, j, cfg), pair_frame_ttc_reference(tracks, i, j, cfg)
+    assert np.array_equal(fast, ref)
+    assert np.isfinite(ref).any()  # the comparison saw closing pairs, not only culled ones
+
+
+def test_pair_frame_ttc_cull_keeps_pairs_at_the_edge_of_reach():
+    """Two agents whose centres pass exactly one reach sum apart (and a hair closer / further)."""
+
+    reach = math.hypot(4.5, 1.8)  # sum of the two half diagonals
+    cfg = ConflictConfig()
+    for gap in (reach * (1 - 1e-12), reach, reach * (1 + 1e-10), reach * (1 + 1e-6), reach + 0.01):
+        tracks = _tracks([lambda t: (1000.0 + 0 * t, -2000.0 + 0 * t, 0 * t, 0 * t, 0 * t),
+                          lambda t, g=gap: (1000.0 + 20 - 5 * t, -2000.0 + g + 0 * t, -5 + 0 * t, 0 * t,
+                                            math.pi + 0 * t)])
+        i, j = _all_pairs(2)
+        assert np.array_equal(pair_frame_ttc(tracks, i, j, cfg), pair_frame_ttc_reference(tracks, i, j, cfg))
+        sl = slice(H, H + F)
+        kept = _boxes_may_meet(tracks.x[:, sl], tracks.y[:, sl], tracks.vx[:, sl], tracks.vy[:, sl],
+                               tracks.valid[:, sl], np.full(2, reach / 2), i, j, cfg.ttc_horizon_s)
+        assert kept[0] == (gap <= reach * (1 + 1e-6))  # kept up to the reach (plus margin), culled beyond
+
+
+def test_pair_frame_ttc_cull_with_unobserved_and_nan_frames():
+
+    tracks = _random_tracks(7, 10)
+    tracks.valid[3, H:] = False  # never observed in the future
+    tracks.x[4, H + 5] = np.nan  # a NaN where observed keeps the pair (no cull on NaN)
+    tracks.x[5, H + 2:] = np.nan
+    tracks.valid[5, H + 2:] = False  # NaN only where unobserved: ignored like the reference
+    i, j = _all_pairs(10)
+    cfg = ConflictConfig()
+    with np.errstate(invalid="ignore"):
+        fast, ref = pair_frame_ttc(tracks, i, j, cfg), pair_frame_ttc_reference(tracks, i, j, cfg)
+    assert np.array_equal(fast, ref)
+
+
+def test_pair_frame_ttc_equals_the_reference_on_real_windows(gl_recording_path):
+    from risk_labels.recordings import load_recording
+
+    rec = load_recording(gl_recording_path)
+    cfg, closing = ConflictConfig(), 0
+    for start in range(0, 1200, 40):
+        ag = np.flatnonzero(rec.valid[:, start + H - 1])[:20]
+        sl = slice(start, start + H + F)
+        tracks = WindowTracks(
+            agent_ids=[str(t) for t in rec.track_ids[ag]], agent_types=list(rec.agent_type[ag]),
+            length=rec.length[ag], width=rec.width[ag], x=rec.x[ag, sl], y=rec.y[ag, sl],
+            vx=rec.vx[ag, sl], vy=rec.vy[ag, sl], psi=rec.psi[ag, sl], valid=rec.valid[ag, sl],
+            n_history=H, dt=rec.dt,
+        )
+        i, j = _all_pairs(len(ag))
+        ref = pair_frame_ttc_reference(tracks, i, j, cfg)
+        assert np.array_equal(pair_frame_ttc(tracks, i, j, cfg), ref)
+        closing += int(np.isfinite(ref).any())
+    assert closing >= 5
