@@ -106,16 +106,6 @@ def expanded_tracks(segment, future_xy: np.ndarray, agents: np.ndarray, dt: floa
     )
 
 
-def mode_pairs(types: list[str], n: int, k_modes: int, cfg: ConflictConfig):
-    """Vehicle pairs (a < b, (P,) indices among the n agents) and, mode-major over K modes, each
-    pair-mode's mode (P K,) and rows in the expanded tracks (P K,)."""
-    veh = np.flatnonzero([t in cfg.vehicle_types for t in types[:n]])
-    a, b = np.triu_indices(veh.size, k=1)
-    a, b = veh[a], veh[b]
-    k = np.repeat(np.arange(k_modes), a.size)
-    return a, b, k, np.tile(a, k_modes) + k * n, np.tile(b, k_modes) + k * n
-
-
 def future_ssm(segment, future_xy: np.ndarray, probs: np.ndarray, real: np.ndarray, dt: float,
                cfg: ConflictConfig | None = None) -> FutureSSM:
     """The measures of one segment from its K predicted futures (see the module docstring).
@@ -131,53 +121,106 @@ def _empty(n_seg: int) -> FutureSSM:
     return FutureSSM(0.0, 0.0, np.zeros(n_seg), e_i, e_i, e_f, e_f, e_f)
 
 
-def _concat_tracks(parts: list[WindowTracks], dt: float) -> WindowTracks:
-    def cat(name):
-        return np.concatenate([np.asarray(getattr(t, name)) for t in parts], axis=0)
+_TRIU: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
+
+def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """np.triu_indices(n, k=1) as int64, cached (the same few sizes come back every batch)."""
+    if n not in _TRIU:
+        a, b = np.triu_indices(n, k=1)
+        _TRIU[n] = (a.astype(np.int64), b.astype(np.int64))
+    return _TRIU[n]
+
+
+def _batch_tracks(segments, futures, agents_of, dt: float) -> WindowTracks:
+    """History + every mode's predicted future of the given agents of all segments, as one track set.
+
+    Agent-major rows: agent g (the g-th selected agent over all segments, in order) in mode k is
+    row g * K + k. The same states as `expanded_tracks` per segment (whose rows are mode-major):
+    only the row order differs, which the per-row kernels do not see. Ids and types are left
+    empty (the kernels use neither).
+    """
+    hist = {name: np.concatenate([np.asarray(getattr(seg, name), dtype=np.float64)[ag]
+                                  for seg, ag in zip(segments, agents_of, strict=True)])
+            for name in ("x", "y", "vx", "vy", "heading")}
+    hvalid = np.concatenate([np.asarray(seg.valid, bool)[ag]
+                             for seg, ag in zip(segments, agents_of, strict=True)])
+    size = {name: np.concatenate([np.asarray(getattr(seg, name), dtype=np.float64)[ag]
+                                  for seg, ag in zip(segments, agents_of, strict=True)])
+            for name in ("length", "width")}
+    xy = np.concatenate([np.asarray(fut, dtype=np.float64)[ag]
+                         for fut, ag in zip(futures, agents_of, strict=True)])  # (G, K, F, 2)
+    g, k_modes, f = xy.shape[:3]
+    h = hvalid.shape[1]
+    last = h - 1
+    vx, vy, psi = predicted_states(xy, np.stack([hist["x"][:, last], hist["y"][:, last]], -1),
+                                   hist["heading"][:, last], dt)
+
+    def stack(hist_part: np.ndarray, fut: np.ndarray) -> np.ndarray:  # (G, H), (G, K, F) -> (G K, H + F)
+        out = np.empty((g, k_modes, h + f), dtype=fut.dtype)
+        out[:, :, :h] = hist_part[:, None, :]
+        out[:, :, h:] = fut
+        return out.reshape(g * k_modes, h + f)
+
+    rows = g * k_modes
     return WindowTracks(
-        agent_ids=[i for t in parts for i in t.agent_ids],
-        agent_types=[i for t in parts for i in t.agent_types],
-        length=cat("length"), width=cat("width"), x=cat("x"), y=cat("y"), vx=cat("vx"), vy=cat("vy"),
-        psi=cat("psi"), valid=cat("valid"), n_history=parts[0].n_history, dt=dt)
+        agent_ids=[""] * rows, agent_types=[""] * rows,
+        length=np.repeat(size["length"], k_modes), width=np.repeat(size["width"], k_modes),
+        x=stack(hist["x"], xy[..., 0]), y=stack(hist["y"], xy[..., 1]),
+        vx=stack(hist["vx"], vx), vy=stack(hist["vy"], vy), psi=stack(hist["heading"], psi),
+        valid=stack(hvalid, np.ones((g, k_modes, f), bool)), n_history=h, dt=dt,
+    )
 
 
 def future_ssm_batch(items, dt: float, cfg: ConflictConfig | None = None) -> list[FutureSSM]:
     """`future_ssm` of many segments [(segment, future_xy, probs, real), ...] in one vectorised pass:
     their expanded tracks are stacked, so the TTC and PET kernels run once per batch."""
     cfg = cfg or FUTURE_CONFLICTS
+    sizes = [np.asarray(probs).size for _seg, _fut, probs, _real in items]
+    if len(set(sizes)) > 1:  # rows are agent * K + mode: one pass per number of modes
+        merged: list[FutureSSM | None] = [None] * len(items)
+        for k_modes in sorted(set(sizes)):
+            idx = [s for s, k in enumerate(sizes) if k == k_modes]
+            for s, m in zip(idx, future_ssm_batch([items[s] for s in idx], dt, cfg), strict=True):
+                merged[s] = m
+        return merged  # type: ignore[return-value]
     out: list[FutureSSM | None] = [None] * len(items)
-    parts, jobs, offset = [], [], 0
+    segments, futures, agents_of, jobs, rows_a, rows_b = [], [], [], [], [], []
+    offset = 0  # selected agents so far
     for s, (segment, future_xy, probs, real) in enumerate(items):
         n_seg = len(segment.agent_ids)
         agents = np.flatnonzero(np.asarray(real, dtype=bool))
         probs = np.asarray(probs, dtype=np.float64)
-        if agents.size < 2:
+        types = segment.agent_types
+        veh = np.flatnonzero([types[a] in cfg.vehicle_types for a in agents.tolist()])
+        if agents.size < 2 or veh.size < 2:
             out[s] = _empty(n_seg)
             continue
-        tracks = expanded_tracks(segment, future_xy, agents, dt)
-        a, b, mode, rows_a, rows_b = mode_pairs(tracks.agent_types, agents.size, probs.size, cfg)
-        if a.size == 0:
-            out[s] = _empty(n_seg)
-            continue
-        parts.append(tracks)
-        jobs.append((s, n_seg, agents, probs, a, b, mode, rows_a + offset, rows_b + offset))
-        offset += len(tracks.agent_ids)
+        k_modes = probs.size
+        a, b = _triu(veh.size)
+        a, b = veh[a], veh[b]
+        modes = np.arange(k_modes)[:, None]  # pair-modes mode-major, as `mode_pairs`
+        rows_a.append(((offset + a)[None, :] * k_modes + modes).reshape(-1))
+        rows_b.append(((offset + b)[None, :] * k_modes + modes).reshape(-1))
+        segments.append(segment)
+        futures.append(future_xy)
+        agents_of.append(agents)
+        jobs.append((s, n_seg, agents, probs, a, b))
+        offset += agents.size
     if not jobs:
         return out  # type: ignore[return-value]
-    tracks = _concat_tracks(parts, dt)
-    rows_a = np.concatenate([j[7] for j in jobs])
-    rows_b = np.concatenate([j[8] for j in jobs])
-    ttc = pair_frame_ttc(tracks, rows_a, rows_b, cfg)  # (sum of K P, F)
+    tracks = _batch_tracks(segments, futures, agents_of, dt)
+    rows_a_all, rows_b_all = np.concatenate(rows_a), np.concatenate(rows_b)
+    ttc = pair_frame_ttc(tracks, rows_a_all, rows_b_all, cfg)  # (sum of K P, F)
     min_ttc = ttc.min(axis=1)
     cand = np.flatnonzero((min_ttc >= 0) & (min_ttc <= cfg.ttc_max_s))
     conflict = np.zeros(min_ttc.shape, bool)
     if cand.size:
-        pet = pair_pet(tracks, rows_a[cand], rows_b[cand])
+        pet = pair_pet(tracks, rows_a_all[cand], rows_b_all[cand])
         conflict[cand] = (pet >= 0) & (pet <= cfg.pet_max_s)
     start = 0
-    for s, n_seg, agents, probs, a, b, _mode, ra, _rb in jobs:
-        stop = start + ra.size
+    for s, n_seg, agents, probs, a, b in jobs:
+        stop = start + a.size * probs.size
         out[s] = _segment_measures(n_seg, agents, probs, a, b, ttc[start:stop], min_ttc[start:stop],
                                    conflict[start:stop], dt)
         start = stop
@@ -192,9 +235,17 @@ def _segment_measures(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt) ->
     inv_km = inv.reshape(k_modes, n_pairs)
     mode_conflict = conflict_km.any(1)
     agent_conflict = np.zeros(n_seg)
-    for k in np.flatnonzero(mode_conflict):
-        members = np.unique(np.concatenate([a[conflict_km[k]], b[conflict_km[k]]]))
-        agent_conflict[agents[members]] += probs[k]
+    if mode_conflict.any():
+        # in_mode[k, q]: agent q (index among `agents`) is in a conflicting pair of mode k; the
+        # probabilities add mode by mode in increasing k, as a loop over the conflicting modes would
+        k_idx, p_idx = np.nonzero(conflict_km)
+        in_mode = np.zeros((k_modes, agents.size), bool)
+        in_mode[k_idx, a[p_idx]] = True
+        in_mode[k_idx, b[p_idx]] = True
+        total = np.zeros(agents.size)
+        for k in np.flatnonzero(mode_conflict).tolist():
+            total[in_mode[k]] += probs[k]
+        agent_conflict[agents] = total
     # each pair's explaining mode: likeliest conflicting one, else likeliest closing one
     closing = np.isfinite(min_ttc.reshape(k_modes, n_pairs))
     weight = np.where(conflict_km, probs[:, None] + 1.0, np.where(closing, probs[:, None], -1.0))

@@ -7,9 +7,12 @@ exactly the same outputs on random and real inputs.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
-from risk_labels.conflict_rule import ConflictConfig, WindowTracks, parallel_sideswipe
+from model.future_ssm import FUTURE_CONFLICTS, MIN_TTC_S, FutureSSM, _empty, expanded_tracks
+from risk_labels.conflict_rule import ConflictConfig, WindowTracks, pair_pet, parallel_sideswipe
 from risk_labels.geometry import ttc_boxes
 
 
@@ -42,3 +45,118 @@ def pair_frame_ttc_reference(tracks: WindowTracks, i: np.ndarray, j: np.ndarray,
                               x[b, f], y[b, f], psi[b, f], length[b], width[b], vx[b, f], vy[b, f],
                               horizon=cfg.ttc_horizon_s)
     return np.where(ttc <= cfg.ttc_horizon_s, ttc, np.inf)
+
+
+# --- model.future_ssm ---
+
+
+def mode_pairs(types: list[str], n: int, k_modes: int, cfg: ConflictConfig):
+    """Vehicle pairs (a < b, (P,) indices among the n agents) and, mode-major over K modes, each
+    pair-mode's mode (P K,) and rows in the expanded tracks (P K,)."""
+    veh = np.flatnonzero([t in cfg.vehicle_types for t in types[:n]])
+    a, b = np.triu_indices(veh.size, k=1)
+    a, b = veh[a], veh[b]
+    k = np.repeat(np.arange(k_modes), a.size)
+    return a, b, k, np.tile(a, k_modes) + k * n, np.tile(b, k_modes) + k * n
+
+
+def _concat_tracks(parts: list[WindowTracks], dt: float) -> WindowTracks:
+    def cat(name):
+        return np.concatenate([np.asarray(getattr(t, name)) for t in parts], axis=0)
+
+    return WindowTracks(
+        agent_ids=[i for t in parts for i in t.agent_ids],
+        agent_types=[i for t in parts for i in t.agent_types],
+        length=cat("length"), width=cat("width"), x=cat("x"), y=cat("y"), vx=cat("vx"), vy=cat("vy"),
+        psi=cat("psi"), valid=cat("valid"), n_history=parts[0].n_history, dt=dt)
+
+
+def future_ssm_batch_reference(items, dt: float, cfg: ConflictConfig | None = None) -> list[FutureSSM]:
+    """`model.future_ssm.future_ssm_batch` before the batch-wide track building (per-segment
+    `expanded_tracks` concatenated, mode-major rows) and the scatter in `_segment_measures`."""
+    cfg = cfg or FUTURE_CONFLICTS
+    out: list[FutureSSM | None] = [None] * len(items)
+    parts, jobs, offset = [], [], 0
+    for s, (segment, future_xy, probs, real) in enumerate(items):
+        n_seg = len(segment.agent_ids)
+        agents = np.flatnonzero(np.asarray(real, dtype=bool))
+        probs = np.asarray(probs, dtype=np.float64)
+        if agents.size < 2:
+            out[s] = _empty(n_seg)
+            continue
+        tracks = expanded_tracks(segment, future_xy, agents, dt)
+        a, b, mode, rows_a, rows_b = mode_pairs(tracks.agent_types, agents.size, probs.size, cfg)
+        if a.size == 0:
+            out[s] = _empty(n_seg)
+            continue
+        parts.append(tracks)
+        jobs.append((s, n_seg, agents, probs, a, b, mode, rows_a + offset, rows_b + offset))
+        offset += len(tracks.agent_ids)
+    if not jobs:
+        return out  # type: ignore[return-value]
+    tracks = _concat_tracks(parts, dt)
+    rows_a = np.concatenate([j[7] for j in jobs])
+    rows_b = np.concatenate([j[8] for j in jobs])
+    ttc = pair_frame_ttc_reference(tracks, rows_a, rows_b, cfg)  # (sum of K P, F)
+    min_ttc = ttc.min(axis=1)
+    cand = np.flatnonzero((min_ttc >= 0) & (min_ttc <= cfg.ttc_max_s))
+    conflict = np.zeros(min_ttc.shape, bool)
+    if cand.size:
+        pet = pair_pet(tracks, rows_a[cand], rows_b[cand])
+        conflict[cand] = (pet >= 0) & (pet <= cfg.pet_max_s)
+    start = 0
+    for s, n_seg, agents, probs, a, b, _mode, ra, _rb in jobs:
+        stop = start + ra.size
+        out[s] = _segment_measures_reference(n_seg, agents, probs, a, b, ttc[start:stop], min_ttc[start:stop],
+                                   conflict[start:stop], dt)
+        start = stop
+    return out  # type: ignore[return-value]
+
+
+def _segment_measures_reference(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt) -> FutureSSM:
+    """One segment's measures from its pair-mode TTC (K P, F) and conflict flags (mode-major)."""
+    k_modes, n_pairs = probs.size, a.size
+    conflict_km = conflict.reshape(k_modes, n_pairs)
+    inv = np.where(np.isfinite(min_ttc), 1.0 / np.maximum(min_ttc, MIN_TTC_S), 0.0)
+    inv_km = inv.reshape(k_modes, n_pairs)
+    mode_conflict = conflict_km.any(1)
+    agent_conflict = np.zeros(n_seg)
+    for k in np.flatnonzero(mode_conflict):
+        members = np.unique(np.concatenate([a[conflict_km[k]], b[conflict_km[k]]]))
+        agent_conflict[agents[members]] += probs[k]
+    # each pair's explaining mode: likeliest conflicting one, else likeliest closing one
+    closing = np.isfinite(min_ttc.reshape(k_modes, n_pairs))
+    weight = np.where(conflict_km, probs[:, None] + 1.0, np.where(closing, probs[:, None], -1.0))
+    best_mode = np.argmax(weight, axis=0)  # (P,)
+    best_rows = best_mode * n_pairs + np.arange(n_pairs)
+    peak = (np.argmin(ttc[best_rows], axis=1) + 1) * dt
+    peak = np.where(closing[best_mode, np.arange(n_pairs)], peak, np.nan)
+    return FutureSSM(
+        conflict_probability=float(probs[mode_conflict].sum()),
+        inv_ttc=float((probs * inv_km.max(1)).sum()),
+        agent_conflict=agent_conflict,
+        pair_a=agents[a], pair_b=agents[b],
+        pair_conflict=(probs[:, None] * conflict_km).sum(0),
+        pair_inv_ttc=(probs[:, None] * inv_km).sum(0),
+        pair_peak_t_s=peak.astype(np.float64),
+    )
+
+
+# --- real inputs for the oracle tests ---
+
+
+@functools.cache
+def recording_windows(path: str) -> tuple:
+    """Training windows (history segment with its map polylines + true future) cut from one real
+    recording exactly as `training.windows` cuts them; cached for the session."""
+    from pathlib import Path
+
+    from model.features import FeatureConfig
+    from model.maps import find_map, load_map
+    from risk_labels.recordings import load_recording
+    from training.windows import windows_from_recording
+
+    rec = load_recording(Path(path))
+    map_path = find_map(rec.scenario, Path(path), None)
+    map_data = load_map(map_path) if map_path is not None else None
+    return tuple(windows_from_recording(rec, {"risk": np.zeros_like(rec.x)}, FeatureConfig(), map_data))

@@ -181,3 +181,86 @@ def test_parallel_platoon_and_stopped_queue_do_not_conflict():
                        np.ones(n, bool), DT)
     assert queue.conflict_probability == 0.0 and queue.inv_ttc == 0.0
     assert queue.best_pair() is None
+
+
+# --- the batch-wide fast path == the per-segment implementation it replaced (bit for bit) ---
+
+
+def _assert_same_ssm(got, want):
+    for name in ("conflict_probability", "inv_ttc", "agent_conflict", "pair_a", "pair_b", "pair_conflict",
+                 "pair_inv_ttc", "pair_peak_t_s"):
+        g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
+        assert g.dtype == w.dtype and g.shape == w.shape, name
+        assert np.array_equal(g, w, equal_nan=g.dtype.kind == "f"), name
+
+
+def _random_items(rng, count, k_modes):
+    items = []
+    for _ in range(count):
+        n = int(rng.integers(0, 9))
+        seg, future = _random_scene(rng, max(n, 1), k_modes, crossing=bool(rng.random() < 0.7))
+        seg.agent_types = list(rng.choice(["car", "truck", "pedestrian", "bicycle"], len(seg.agent_types),
+                                          p=[0.6, 0.2, 0.1, 0.1]))
+        real = rng.random(len(seg.agent_types)) < 0.85
+        items.append((seg, future, rng.dirichlet(np.ones(k_modes)), real))
+    return items
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_future_ssm_batch_equals_the_per_segment_reference_on_random_batches(seed):
+    from fast_path_reference import future_ssm_batch_reference
+
+    from model.future_ssm import future_ssm_batch
+
+    rng = np.random.default_rng(1000 + seed)
+    items = _random_items(rng, 12, k_modes=int(rng.integers(1, 7)))
+    got, want = future_ssm_batch(items, DT), future_ssm_batch_reference(items, DT)
+    for g, w in zip(got, want, strict=True):
+        _assert_same_ssm(g, w)
+    assert any(w.conflict_probability > 0 for w in want)  # conflicts were compared, not only zeros
+
+
+def test_future_ssm_batch_with_different_mode_counts_in_one_batch():
+    from fast_path_reference import future_ssm_batch_reference
+
+    from model.future_ssm import future_ssm_batch
+
+    rng = np.random.default_rng(7)
+    items = _random_items(rng, 4, 3) + _random_items(rng, 3, 5) + _random_items(rng, 2, 3)
+    order = rng.permutation(len(items))
+    items = [items[i] for i in order]
+    for g, w in zip(future_ssm_batch(items, DT), future_ssm_batch_reference(items, DT), strict=True):
+        _assert_same_ssm(g, w)
+
+
+def test_future_ssm_batch_equals_the_reference_on_real_windows(data_root):
+    """Real segments with six futures each: the true one and five perturbed (turned, sped up, noisy)."""
+    from fast_path_reference import future_ssm_batch_reference, recording_windows
+
+    from model.future_ssm import future_ssm_batch
+
+    path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
+    windows = recording_windows(str(path))[:96]
+    rng = np.random.default_rng(3)
+    items = []
+    for w in windows:
+        seg, true = w.segment, np.asarray(w.future_xy, np.float64)
+        last = np.stack([seg.x[:, -1], seg.y[:, -1]], -1)[:, None, :]
+        modes = [true]
+        for _ in range(5):
+            scale, turn = rng.uniform(0.6, 1.4), rng.normal(0, 0.1)
+            c, s = math.cos(turn), math.sin(turn)
+            rel = (true - last) * scale
+            rel = np.stack([c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1]], -1)
+            modes.append(last + rel + rng.normal(0, 0.1, true.shape))
+        future = np.where(np.isfinite(np.stack(modes, 1)), np.stack(modes, 1), 0.0)
+        items.append((seg, future, rng.dirichlet(np.ones(6)), np.asarray(seg.valid[:, -1], bool)))
+    want = []
+    for lo in range(0, len(items), 32):
+        batch = items[lo:lo + 32]
+        got = future_ssm_batch(batch, DT)
+        ref = future_ssm_batch_reference(batch, DT)
+        for g, w in zip(got, ref, strict=True):
+            _assert_same_ssm(g, w)
+        want += ref
+    assert sum(w.conflict_probability > 0 for w in want) >= 3
