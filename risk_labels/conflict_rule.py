@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from risk_labels.geometry import box_overlap, ttc_boxes
+from risk_labels.geometry import _contact_interval_cs, box_overlap
 from risk_labels.types import FRAME_DT_S
 
 
@@ -172,11 +172,16 @@ def _boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon: float) -> np.ndar
         return np.zeros(i.shape, dtype=bool)
     ex, ey = x + vx * horizon, y + vy * horizon
     with np.errstate(invalid="ignore"):
-        lox = np.where(valid, np.minimum(x, ex), np.inf).min(axis=1)
-        hix = np.where(valid, np.maximum(x, ex), -np.inf).max(axis=1)
-        loy = np.where(valid, np.minimum(y, ey), np.inf).min(axis=1)
-        hiy = np.where(valid, np.maximum(y, ey), -np.inf).max(axis=1)
-        seen = valid.any(axis=1)
+        if valid.all():  # predicted futures: every frame observed
+            seen = np.ones(x.shape[0], dtype=bool)
+            lox, hix = np.minimum(x.min(axis=1), ex.min(axis=1)), np.maximum(x.max(axis=1), ex.max(axis=1))
+            loy, hiy = np.minimum(y.min(axis=1), ey.min(axis=1)), np.maximum(y.max(axis=1), ey.max(axis=1))
+        else:
+            seen = valid.any(axis=1)
+            lox = np.where(valid, np.minimum(x, ex), np.inf).min(axis=1)
+            hix = np.where(valid, np.maximum(x, ex), -np.inf).max(axis=1)
+            loy = np.where(valid, np.minimum(y, ey), np.inf).min(axis=1)
+            hiy = np.where(valid, np.maximum(y, ey), -np.inf).max(axis=1)
         scale = np.where(seen, np.maximum(np.maximum(np.abs(lox), np.abs(hix)),
                                           np.maximum(np.abs(loy), np.abs(hiy))), 0.0)
         margin = 1e-6 * (1.0 + np.maximum(scale[i], scale[j]))  # m, >> rounding of the test's arithmetic
@@ -204,28 +209,58 @@ def pair_frame_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: Conf
     length, width = np.asarray(tracks.length), np.asarray(tracks.width)
     reach = np.hypot(length, width) / 2
     i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
+    horizon = cfg.ttc_horizon_s
     ttc = np.full((i.size, x.shape[1]), np.inf)
-    rows = np.flatnonzero(_boxes_may_meet(x, y, vx, vy, valid, reach, i, j, cfg.ttc_horizon_s))
+    rows = np.flatnonzero(_boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon))
+    if rows.size == 0:
+        return ttc
     ii, jj = i[rows], j[rows]
     ok = valid[ii] & valid[jj]
-    dx, dy = x[jj] - x[ii], y[jj] - y[ii]
-    dvx, dvy = vx[jj] - vx[ii], vy[jj] - vy[ii]
-    dv2 = dvx * dvx + dvy * dvy
-    t_near = np.clip(-(dx * dvx + dy * dvy) / np.maximum(dv2, 1e-12), 0.0, cfg.ttc_horizon_s)
-    cx, cy = dx + dvx * t_near, dy + dvy * t_near
+    state = np.stack([x, y, vx, vy], axis=1)  # (N, 4, F): one gather per side instead of four
+    rel = state[jj]
+    rel -= state[ii]  # (dx, dy, dvx, dvy) of j relative to i
+    dx, dy, dvx, dvy = rel[:, 0], rel[:, 1], rel[:, 2], rel[:, 3]
+    # closest approach within the horizon, t = clip(-(d . dv) / max(|dv|^2, 1e-12), 0, horizon), and
+    # |d + dv t|^2, computed in place (the same operations in the same order as written out)
+    t_near = dx * dvx
+    t_near += dy * dvy
+    np.negative(t_near, out=t_near)
+    dv2 = dvx * dvx
+    dv2 += dvy * dvy
+    np.maximum(dv2, 1e-12, out=dv2)
+    t_near /= dv2
+    np.clip(t_near, 0.0, horizon, out=t_near)
+    cx = dvx * t_near
+    cx += dx
+    cy = dvy * t_near
+    cy += dy
+    cx *= cx
+    cy *= cy
+    cx += cy
     r = (reach[ii] + reach[jj])[:, None]
-    ok &= cx * cx + cy * cy <= r * r * (1.0 + 1e-9) + 1e-9
+    ok &= cx <= r * r * (1.0 + 1e-9) + 1e-9
     p, f = np.nonzero(ok)
-    if p.size:
-        p = rows[p]
-        a, b = i[p], j[p]
-        side = parallel_sideswipe(x[a, f], y[a, f], psi[a, f], width[a], x[b, f], y[b, f], psi[b, f],
-                                  width[b], cfg.parallel_heading_deg)
-        p, f, a, b = p[~side], f[~side], a[~side], b[~side]
-        ttc[p, f] = ttc_boxes(x[a, f], y[a, f], psi[a, f], length[a], width[a], vx[a, f], vy[a, f],
-                              x[b, f], y[b, f], psi[b, f], length[b], width[b], vx[b, f], vy[b, f],
-                              horizon=cfg.ttc_horizon_s)
-    return np.where(ttc <= cfg.ttc_horizon_s, ttc, np.inf)
+    if p.size == 0:
+        return ttc
+    d = rel[p, :, f]  # (n, 4) offsets and relative velocities at the surviving (pair, frame)s
+    a, b = ii[p], jj[p]
+    psi_a, psi_b = psi[a, f], psi[b, f]
+    ca, sa, cb, sb = np.cos(psi_a), np.sin(psi_a), np.cos(psi_b), np.sin(psi_b)
+    # parallel sideswipes (`parallel_sideswipe`, on the offsets and the cos/sin computed once)
+    dpsi = np.abs(_wrap(psi_a - psi_b))
+    mean = np.arctan2(sa + sb, ca + cb)
+    lateral = np.abs(-d[:, 0] * np.sin(mean) + d[:, 1] * np.cos(mean))
+    side = (dpsi <= math.radians(cfg.parallel_heading_deg) + 1e-12) & (lateral >= (width[a] + width[b]) / 2)
+    keep = ~side
+    p, f, a, b, d = rows[p[keep]], f[keep], a[keep], b[keep], d[keep]
+    # exact box TTC (`ttc_boxes` on the offsets and the cos/sin computed once)
+    enter, leave = _contact_interval_cs(d[:, 0], d[:, 1], d[:, 2], d[:, 3], ca[keep], sa[keep],
+                                        0.5 * length[a], 0.5 * width[a], cb[keep], sb[keep],
+                                        0.5 * length[b], 0.5 * width[b])
+    first = np.maximum(enter, 0.0)
+    hit = (first <= leave) & (first <= horizon)
+    ttc[p, f] = np.where(hit, first, np.inf)
+    return ttc
 
 
 def pair_min_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: ConflictConfig) -> np.ndarray:
