@@ -467,7 +467,8 @@ def scene_origin(x_last: np.ndarray, y_last: np.ndarray, present: np.ndarray) ->
     return np.array([x_last[sel].mean(), y_last[sel].mean()])
 
 
-def _segment_arrays(seg: Segment, cfg: FeatureConfig) -> tuple[dict[str, np.ndarray], SceneFrame]:
+def _agent_arrays(seg: Segment) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """One segment's agent inputs, plus its agents' poses, presence and scene origin."""
     n = seg.num_agents
     idx = _last_valid_index(seg.valid) if n else np.zeros(0, dtype=int)
     rows = np.arange(n)
@@ -489,42 +490,137 @@ def _segment_arrays(seg: Segment, cfg: FeatureConfig) -> tuple[dict[str, np.ndar
     attr[:, 0], attr[:, 1] = seg.length, seg.width
     for i, t in enumerate(seg.agent_types):
         attr[i, 2 + AGENT_TYPES.index(t)] = 1.0
-    agent_xy = pose[present, :2] if present.any() else pose[:, :2]
-    kept_pts, kept_off, kept_types, res = _prepare(seg.polylines, origin, agent_xy, cfg)
-    m = len(kept_types)
-    pts, off = drop_repeated_points(kept_pts, kept_off)  # as _flatten would on the kept pieces
-    arc = local_arc_length(pts, off)
-    totals = polyline_lengths(pts, off, arc)
-    idx_m = np.arange(m)
-    pose_m = pose_at_middle(pts, off, idx_m, np.zeros(m), totals, arc)
-    map_points = to_local(res, pose_m)
-    map_pose = np.concatenate([pose_m[:, :2] - origin, pose_m[:, 2:]], axis=-1)
-    map_attr = np.zeros((m, MAP_ATTR_DIM))
-    map_attr[idx_m, [POLYLINE_TYPES.index(t) for t in kept_types]] = 1.0
     arrays = {
         "agent_hist": hist,
         "agent_hist_mask": seg.valid.copy(),
         "agent_pose": scene_pose,
         "agent_attr": attr,
         "agent_mask": present.copy(),
-        "map_points": map_points,
-        "map_pose": map_pose,
-        "map_attr": map_attr,
-        "map_mask": np.ones(m, dtype=bool),
     }
-    frame = SceneFrame(
-        segment_id=seg.id,
-        origin=origin,
-        agent_pose=pose,
-        agent_ids=list(seg.agent_ids),
-        agent_valid=present.copy(),
-        num_agents=n,
-        num_polylines=m,
-        padded_agents=0,
-        padded_polylines=0,
-        segment=seg,
-    )
-    return arrays, frame
+    return arrays, pose, present, origin
+
+
+def _segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray, n_seg: int) -> np.ndarray:
+    """`local_arc_length` of each segment's own (points, offsets) over many segments' polylines at
+    once (`seg_of`: the segment of each polyline, non-decreasing), bit for bit: the flat cumsum
+    that `local_arc_length` runs over one segment restarts at every segment here."""
+    z = len(points)
+    if z == 0:
+        return np.zeros(0)
+    counts = np.diff(offsets)
+    d = np.zeros(z)
+    d[1:] = np.hypot(points[1:, 0] - points[:-1, 0], points[1:, 1] - points[:-1, 1])
+    starts = offsets[:-1][counts > 0]
+    d[starts] = 0.0
+    per_seg = np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64)
+    seg_first = np.cumsum(per_seg) - per_seg
+    width = int(per_seg.max())
+    if n_seg * width > 8 * z + 4096:  # very uneven maps: one cumsum per segment instead of a grid
+        c = np.concatenate([np.cumsum(d[a:a + k]) for a, k in zip(seg_first, per_seg, strict=True)])
+    else:
+        point_seg = np.repeat(np.arange(n_seg), per_seg)
+        col = np.arange(z) - seg_first[point_seg]
+        grid = np.zeros((n_seg, width))
+        grid[point_seg, col] = d
+        c = np.cumsum(grid, axis=1)[point_seg, col]  # a row's cumsum adds in order, as over one segment
+    return c - np.repeat(c[starts], counts[counts > 0])
+
+
+def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
+                agent_xy_of: Sequence[np.ndarray], cfg: FeatureConfig) -> list[dict[str, np.ndarray]]:
+    """Map inputs of many segments, the same arrays `_prepare` + the polyline poses give for each
+    segment alone: flattening, clipping, splitting, interval extraction and the polyline-frame
+    transform run once over all segments' polylines (each polyline against its own segment's
+    disk); only the per-segment arc-length interpolation (resampling, mid poses) loops."""
+    n_seg = len(polylines_of)
+    seg_of_input = np.repeat(np.arange(n_seg), [len(p) for p in polylines_of])
+    pts, off, types = _flatten([pl for polys in polylines_of for pl in polys])
+    pts, off, parent = clip_to_disk(pts, off, origins[seg_of_input], cfg.map_radius_m)
+    seg_of = seg_of_input[parent]  # segment of every clipped piece (non-decreasing)
+    arc = _segment_arc(pts, off, seg_of, n_seg)
+    totals = polyline_lengths(pts, off, arc)
+    piece, lo, hi = split_intervals(totals, cfg.polyline_max_length_m)
+    q_bounds = np.searchsorted(seg_of, np.arange(n_seg + 1))  # clipped polylines of each segment
+    k_bounds = np.searchsorted(piece, q_bounds)  # their intervals
+    kept, res_of = [], []
+    for s in range(n_seg):
+        q0, q1, k0, k1 = q_bounds[s], q_bounds[s + 1], k_bounds[s], k_bounds[s + 1]
+        p0, p1 = off[q0], off[q1]
+        sp, slo, shi = piece[k0:k1] - q0, lo[k0:k1], hi[k0:k1]
+        res = resample_intervals(pts[p0:p1], off[q0:q1 + 1] - p0, sp, slo, shi, cfg.polyline_points,
+                                 arc[p0:p1])
+        keep = np.arange(k0, k1)
+        if k1 - k0 > cfg.max_polylines:  # as `_prepare`: the nearest to the agents (or the origin)
+            agent_xy, origin = agent_xy_of[s], origins[s]
+            if len(agent_xy):
+                d = np.hypot(res[:, :, None, 0] - agent_xy[:, 0], res[:, :, None, 1] - agent_xy[:, 1]).min(
+                    axis=(1, 2)
+                )
+            else:
+                d = np.hypot(res[..., 0] - origin[0], res[..., 1] - origin[1]).min(axis=1)
+            sel = np.sort(np.argsort(d, kind="stable")[: cfg.max_polylines])
+            keep, res = keep[sel], res[sel]
+        kept.append(keep)
+        res_of.append(res)
+    keep = np.concatenate(kept)
+    res_all = np.concatenate(res_of) if res_of else np.zeros((0, cfg.polyline_points, 2))
+    kept_pts, kept_off = interval_points_flat(pts, off, piece[keep], lo[keep], hi[keep])
+    kept_seg = seg_of[piece[keep]]
+    kept_types = [types[t] for t in parent[piece[keep]].tolist()]
+    pts2, off2 = drop_repeated_points(kept_pts, kept_off)  # as _flatten would on the kept pieces
+    arc2 = _segment_arc(pts2, off2, kept_seg, n_seg)
+    totals2 = polyline_lengths(pts2, off2, arc2)
+    m_bounds = np.searchsorted(kept_seg, np.arange(n_seg + 1))
+    poses = []
+    for s in range(n_seg):
+        m0, m1 = m_bounds[s], m_bounds[s + 1]
+        p0, p1 = off2[m0], off2[m1]
+        m = m1 - m0
+        poses.append(pose_at_middle(pts2[p0:p1], off2[m0:m1 + 1] - p0, np.arange(m), np.zeros(m),
+                                    totals2[m0:m1], arc2[p0:p1]))
+    pose_m = np.concatenate(poses)
+    map_points = to_local(res_all, pose_m)
+    map_pose = np.concatenate([pose_m[:, :2] - origins[kept_seg], pose_m[:, 2:]], axis=-1)
+    map_attr = np.zeros((len(kept_types), MAP_ATTR_DIM))
+    map_attr[np.arange(len(kept_types)), [POLYLINE_TYPES.index(t) for t in kept_types]] = 1.0
+    return [
+        {
+            "map_points": map_points[m0:m1],
+            "map_pose": map_pose[m0:m1],
+            "map_attr": map_attr[m0:m1],
+            "map_mask": np.ones(m1 - m0, dtype=bool),
+        }
+        for m0, m1 in zip(m_bounds[:-1], m_bounds[1:], strict=True)
+    ]
+
+
+def _segments_arrays(segs: Sequence[Segment], cfg: FeatureConfig) -> list[tuple[dict[str, np.ndarray],
+                                                                                SceneFrame]]:
+    """Network input arrays (unpadded) and SceneFrame of every (validated) segment."""
+    agent_parts, origins, agent_xy_of = [], [], []
+    for seg in segs:
+        arrays, pose, present, origin = _agent_arrays(seg)
+        agent_parts.append((arrays, pose, present, origin))
+        origins.append(origin)
+        agent_xy_of.append(pose[present, :2] if present.any() else pose[:, :2])
+    maps = _map_arrays([seg.polylines for seg in segs], np.array(origins).reshape(-1, 2), agent_xy_of, cfg)
+    out = []
+    for seg, (arrays, pose, present, origin), map_part in zip(segs, agent_parts, maps, strict=True):
+        arrays.update(map_part)
+        frame = SceneFrame(
+            segment_id=seg.id,
+            origin=origin,
+            agent_pose=pose,
+            agent_ids=list(seg.agent_ids),
+            agent_valid=present.copy(),
+            num_agents=seg.num_agents,
+            num_polylines=len(map_part["map_mask"]),
+            padded_agents=0,
+            padded_polylines=0,
+            segment=seg,
+        )
+        out.append((arrays, frame))
+    return out
 
 
 def build_features(
@@ -543,12 +639,9 @@ def build_features(
     """
     if len(segments) == 0:
         raise ValueError("build_features: no segments")
-    per, frames = [], []
-    for seg in segments:
-        checked = seg if isinstance(seg, ValidatedSegment) else validate_segment(seg, cfg)
-        a, f = _segment_arrays(checked, cfg)
-        per.append(a)
-        frames.append(f)
+    checked = [seg if isinstance(seg, ValidatedSegment) else validate_segment(seg, cfg) for seg in segments]
+    built = _segments_arrays(checked, cfg)
+    per, frames = [a for a, _ in built], [f for _, f in built]
     need_n = max(1, max(f.num_agents for f in frames))
     need_m = max(1, max(f.num_polylines for f in frames))
     n = need_n if n_agents is None else int(n_agents)

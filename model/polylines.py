@@ -172,6 +172,7 @@ def clip_to_disk(
     Same result as `clip_polyline_to_disk` on each polyline, in order. The quadratic runs only on
     segments whose bounding box comes within `_CLIP_MARGIN_M` of the disk's (the others cannot
     touch it), which is most of the work saved when a client sends a larger map than the disk.
+    `center` is one (2,) centre or one per polyline (Q, 2) (many segments' maps clipped at once).
     """
     z = len(points)
     empty = (np.zeros((0, 2)), np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64))
@@ -180,6 +181,9 @@ def clip_to_disk(
     counts = np.diff(offsets)
     has_next = np.ones(z, dtype=bool)
     has_next[offsets[1:][counts > 0] - 1] = False  # the last point of a polyline starts no segment
+    center = np.asarray(center, dtype=np.float64)
+    if center.ndim == 2:  # per polyline: each point gets its polyline's centre
+        center = np.repeat(center, counts, axis=0).T
     ax, ay = points[:, 0] - center[0], points[:, 1] - center[1]
     reach = radius + _CLIP_MARGIN_M
     near_x = (np.minimum(ax[:-1], ax[1:]) <= reach) & (np.maximum(ax[:-1], ax[1:]) >= -reach)

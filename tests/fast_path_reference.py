@@ -11,7 +11,21 @@ import functools
 
 import numpy as np
 
+from model.features import (
+    AGENT_ATTR_DIM,
+    AGENT_TYPES,
+    MAP_ATTR_DIM,
+    POLYLINE_TYPES,
+    SceneFrame,
+    _last_valid_index,
+    _prepare,
+    rotate,
+    scene_origin,
+    to_local,
+    wrap_angle,
+)
 from model.future_ssm import FUTURE_CONFLICTS, MIN_TTC_S, FutureSSM, _empty, expanded_tracks
+from model.polylines import drop_repeated_points, local_arc_length, polyline_lengths, pose_at_middle
 from risk_labels.conflict_rule import ConflictConfig, WindowTracks, pair_pet, parallel_sideswipe
 from risk_labels.geometry import ttc_boxes
 
@@ -140,6 +154,70 @@ def _segment_measures_reference(n_seg, agents, probs, a, b, ttc, min_ttc, confli
         pair_inv_ttc=(probs[:, None] * inv_km).sum(0),
         pair_peak_t_s=peak.astype(np.float64),
     )
+
+
+# --- model.features ---
+
+
+def segment_arrays_reference(seg, cfg):
+    """`model.features._segment_arrays` before the map features were built for a whole batch at once."""
+    n = seg.num_agents
+    idx = _last_valid_index(seg.valid) if n else np.zeros(0, dtype=int)
+    rows = np.arange(n)
+    pose = (
+        np.stack([seg.x[rows, idx], seg.y[rows, idx], seg.heading[rows, idx]], axis=-1)
+        if n
+        else np.zeros((0, 3))
+    )
+    present = seg.valid[:, -1] if n else np.zeros(0, dtype=bool)
+    origin = scene_origin(pose[:, 0], pose[:, 1], present)
+    xy = np.stack([seg.x, seg.y], axis=-1)  # (N, H, 2)
+    local_xy = to_local(xy, pose)
+    local_v = rotate(np.stack([seg.vx, seg.vy], axis=-1), -pose[:, 2:3])
+    dh = seg.heading - pose[:, 2:3]
+    hist = np.concatenate([local_xy, local_v, np.cos(dh)[..., None], np.sin(dh)[..., None]], axis=-1)
+    hist = np.where(seg.valid[..., None], hist, 0.0)
+    scene_pose = np.concatenate([pose[:, :2] - origin, wrap_angle(pose[:, 2:3])], axis=-1)
+    attr = np.zeros((n, AGENT_ATTR_DIM))
+    attr[:, 0], attr[:, 1] = seg.length, seg.width
+    for i, t in enumerate(seg.agent_types):
+        attr[i, 2 + AGENT_TYPES.index(t)] = 1.0
+    agent_xy = pose[present, :2] if present.any() else pose[:, :2]
+    kept_pts, kept_off, kept_types, res = _prepare(seg.polylines, origin, agent_xy, cfg)
+    m = len(kept_types)
+    pts, off = drop_repeated_points(kept_pts, kept_off)  # as _flatten would on the kept pieces
+    arc = local_arc_length(pts, off)
+    totals = polyline_lengths(pts, off, arc)
+    idx_m = np.arange(m)
+    pose_m = pose_at_middle(pts, off, idx_m, np.zeros(m), totals, arc)
+    map_points = to_local(res, pose_m)
+    map_pose = np.concatenate([pose_m[:, :2] - origin, pose_m[:, 2:]], axis=-1)
+    map_attr = np.zeros((m, MAP_ATTR_DIM))
+    map_attr[idx_m, [POLYLINE_TYPES.index(t) for t in kept_types]] = 1.0
+    arrays = {
+        "agent_hist": hist,
+        "agent_hist_mask": seg.valid.copy(),
+        "agent_pose": scene_pose,
+        "agent_attr": attr,
+        "agent_mask": present.copy(),
+        "map_points": map_points,
+        "map_pose": map_pose,
+        "map_attr": map_attr,
+        "map_mask": np.ones(m, dtype=bool),
+    }
+    frame = SceneFrame(
+        segment_id=seg.id,
+        origin=origin,
+        agent_pose=pose,
+        agent_ids=list(seg.agent_ids),
+        agent_valid=present.copy(),
+        num_agents=n,
+        num_polylines=m,
+        padded_agents=0,
+        padded_polylines=0,
+        segment=seg,
+    )
+    return arrays, frame
 
 
 # --- real inputs for the oracle tests ---

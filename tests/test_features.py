@@ -530,3 +530,94 @@ def test_feature_and_map_modules_never_import_torch():
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# --- the batch-wide map features == the per-segment implementation they replaced (bit for bit) ---
+
+
+def _assert_same_segment_arrays(segs, cfg=CFG):
+    from fast_path_reference import segment_arrays_reference
+
+    from model.features import _segments_arrays
+
+    checked = [validate_segment(s, cfg) for s in segs]
+    got = _segments_arrays(checked, cfg)
+    for seg, (arrays, frame) in zip(checked, got, strict=True):
+        ref_arrays, ref_frame = segment_arrays_reference(seg, cfg)
+        assert arrays.keys() == ref_arrays.keys()
+        for name, want in ref_arrays.items():
+            assert arrays[name].dtype == want.dtype and arrays[name].shape == want.shape, name
+            assert np.array_equal(arrays[name], want), name
+        for field in ("segment_id", "agent_ids", "num_agents", "num_polylines"):
+            assert getattr(frame, field) == getattr(ref_frame, field), field
+        assert np.array_equal(frame.origin, ref_frame.origin)
+        assert np.array_equal(frame.agent_pose, ref_frame.agent_pose)
+        assert np.array_equal(frame.agent_valid, ref_frame.agent_valid)
+    fast, _ = build_features(checked, cfg)
+    want = build_features(checked[:1], cfg, n_agents=fast["agent_mask"].shape[1],
+                          n_polylines=fast["map_mask"].shape[1])[0]
+    for name in FEATURE_NAMES:  # row 0 of the batch is the segment built alone
+        assert np.array_equal(fast[name][:1], want[name]), name
+
+
+def _mixed_segments(rng, count):
+    segs = []
+    for k in range(count):
+        offset = tuple(rng.uniform(-5e4, 5e4, 2))
+        seg = make_segment(rng, n=int(rng.integers(1, 9)), n_poly=int(rng.integers(0, 90)), sid=f"s{k}",
+                           offset=offset)
+        for pl in seg.polylines:  # long polylines (split), far ones (dropped), repeated points
+            if rng.random() < 0.2:
+                pl.points = pl.points[0] + np.cumsum(rng.normal(0, 25, (int(rng.integers(2, 15)), 2)), axis=0)
+            if rng.random() < 0.1:
+                pl.points = pl.points + rng.normal(0, 200, 2)
+            if rng.random() < 0.1 and len(pl.points) > 2:
+                pl.points[2] = pl.points[1]
+        segs.append(seg)
+    return segs
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_batched_map_features_equal_the_per_segment_reference_on_random_segments(seed):
+    rng = np.random.default_rng(500 + seed)
+    segs = _mixed_segments(rng, 10)
+    _assert_same_segment_arrays(segs)
+    # a tight budget forces the selection of the nearest pieces
+    _assert_same_segment_arrays(segs, dataclasses.replace(CFG, max_polylines=7, polyline_max_length_m=8.0))
+
+
+def test_batched_map_features_with_empty_maps_and_no_agents():
+    rng = np.random.default_rng(9)
+    segs = _mixed_segments(rng, 3)
+    segs[1].polylines = []
+    empty = make_segment(rng, n=1, n_poly=0, sid="empty")
+    far = make_segment(rng, n=2, n_poly=4, sid="far")
+    for pl in far.polylines:
+        pl.points = pl.points + 1e3  # nothing within the disk
+    _assert_same_segment_arrays([empty] + segs + [far])
+    _assert_same_segment_arrays([empty])
+
+
+def test_batched_map_features_equal_the_reference_on_real_windows(data_root):
+    from fast_path_reference import recording_windows
+
+    path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
+    windows = recording_windows(str(path))
+    segs = [w.segment for w in windows[:64]]
+    assert sum(len(s.polylines) for s in segs) > 1000
+    for lo in range(0, len(segs), 32):
+        _assert_same_segment_arrays(segs[lo:lo + 32])
+
+
+def test_batched_map_features_equal_the_reference_with_a_whole_real_map(data_root):
+    """Service-style segments carrying the scenario's whole map: clipping and selection matter."""
+    from fast_path_reference import recording_windows
+
+    from model.maps import load_map
+
+    path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
+    whole = load_map(data_root / "maps" / "DR_USA_Roundabout_EP.osm")
+    polys = [Polyline(pl.type, pl.points) for pl in whole.polylines]
+    segs = [dataclasses.replace(w.segment, polylines=polys) for w in recording_windows(str(path))[:40:4]]
+    assert len(polys) > CFG.max_polylines
+    _assert_same_segment_arrays(segs)
