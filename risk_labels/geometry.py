@@ -139,9 +139,12 @@ def _intersect_axis_intervals(axes):
             t1 = (lo - p) / s
             t2 = (hi - p) / s
             moving = s != 0.0
-            inside = (p >= lo) & (p <= hi)
-            a_in = np.where(moving, np.minimum(t1, t2), np.where(inside, -np.inf, np.inf))
-            a_out = np.where(moving, np.maximum(t1, t2), np.where(inside, np.inf, -np.inf))
+            if np.all(moving):  # the usual case: no axis at rest, the where()s below would pick t1, t2
+                a_in, a_out = np.minimum(t1, t2), np.maximum(t1, t2)
+            else:
+                inside = (p >= lo) & (p <= hi)
+                a_in = np.where(moving, np.minimum(t1, t2), np.where(inside, -np.inf, np.inf))
+                a_out = np.where(moving, np.maximum(t1, t2), np.where(inside, np.inf, -np.inf))
             enter = np.maximum(enter, a_in)
             leave = np.minimum(leave, a_out)
     return enter, leave

@@ -177,3 +177,18 @@ def test_same_group_pairs_lists_every_pair_once():
     want = {(a, b) for a in range(7) for b in range(a + 1, 7) if group[a] == group[b]}
     assert got == want and len(i) == len(want)
     assert same_group_pairs(np.array([5]))[0].size == 0
+
+
+def test_axis_intervals_fast_path_without_resting_axes_equals_the_general_path():
+    """No axis at rest takes the branch without np.where: the same times as with one at rest added."""
+    from risk_labels.geometry import _intersect_axis_intervals
+
+    rng = np.random.default_rng(4)
+    n = 2000
+    axes = [(rng.normal(0, 5, n), rng.normal(0, 3, n), -rng.uniform(0.5, 3, n), rng.uniform(0.5, 3, n))
+            for _ in range(4)]
+    padded = [(np.r_[p, 0.3], np.r_[s, 0.0], np.r_[lo, -1.0], np.r_[hi, 1.0]) for p, s, lo, hi in axes]
+    fast = _intersect_axis_intervals(axes)
+    general = _intersect_axis_intervals(padded)  # one resting axis entry: the np.where path for all
+    assert np.array_equal(fast[0], general[0][:n]) and np.array_equal(fast[1], general[1][:n])
+    assert general[0][n] == -np.inf and general[1][n] == np.inf  # at rest inside: always in contact
