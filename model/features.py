@@ -25,7 +25,6 @@ from model.polylines import (
     interval_points_flat,
     local_arc_length,
     polyline_lengths,
-    pose_at_middle,
     resample_intervals,
     split_intervals,
 )
@@ -500,6 +499,24 @@ def _agent_arrays(seg: Segment) -> tuple[dict[str, np.ndarray], np.ndarray, np.n
     return arrays, pose, present, origin
 
 
+def _cumsum_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """np.cumsum over each consecutive group of `values` (group g has sizes[g] entries), restarted
+    per group and bit for bit the cumsum of the group alone (a padded grid's row cumsum adds in
+    order, like a 1-d cumsum; very uneven groups are summed one by one instead)."""
+    z = len(values)
+    if z == 0:
+        return np.zeros(0)
+    first = np.cumsum(sizes) - sizes
+    width = int(sizes.max())
+    if len(sizes) * width > 8 * z + 4096:
+        return np.concatenate([np.cumsum(values[a:a + k]) for a, k in zip(first, sizes, strict=True)])
+    group = np.repeat(np.arange(len(sizes)), sizes)
+    col = np.arange(z) - first[group]
+    grid = np.zeros((len(sizes), width))
+    grid[group, col] = values
+    return np.cumsum(grid, axis=1)[group, col]
+
+
 def _segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray, n_seg: int) -> np.ndarray:
     """`local_arc_length` of each segment's own (points, offsets) over many segments' polylines at
     once (`seg_of`: the segment of each polyline, non-decreasing), bit for bit: the flat cumsum
@@ -512,18 +529,22 @@ def _segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray, n_
     d[1:] = np.hypot(points[1:, 0] - points[:-1, 0], points[1:, 1] - points[:-1, 1])
     starts = offsets[:-1][counts > 0]
     d[starts] = 0.0
-    per_seg = np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64)
-    seg_first = np.cumsum(per_seg) - per_seg
-    width = int(per_seg.max())
-    if n_seg * width > 8 * z + 4096:  # very uneven maps: one cumsum per segment instead of a grid
-        c = np.concatenate([np.cumsum(d[a:a + k]) for a, k in zip(seg_first, per_seg, strict=True)])
-    else:
-        point_seg = np.repeat(np.arange(n_seg), per_seg)
-        col = np.arange(z) - seg_first[point_seg]
-        grid = np.zeros((n_seg, width))
-        grid[point_seg, col] = d
-        c = np.cumsum(grid, axis=1)[point_seg, col]  # a row's cumsum adds in order, as over one segment
+    c = _cumsum_per_group(d, np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64))
     return c - np.repeat(c[starts], counts[counts > 0])
+
+
+def _segment_keys(offsets: np.ndarray, arc: np.ndarray, totals: np.ndarray, seg_of: np.ndarray,
+                  n_seg: int) -> tuple[np.ndarray, np.ndarray]:
+    """`polylines._global_keys` of each segment's own polylines, for many segments at once: per
+    point its segment-local key, per polyline its segment-local base (bit for bit)."""
+    if len(totals) == 0:
+        return np.zeros(len(arc)), np.zeros(0)
+    inclusive = _cumsum_per_group(totals + 1.0, np.bincount(seg_of, minlength=n_seg).astype(np.int64))
+    base = np.zeros(len(totals))
+    follows = np.zeros(len(totals), dtype=bool)
+    follows[1:] = seg_of[1:] == seg_of[:-1]  # not the first polyline of its segment: base = previous sum
+    base[follows] = inclusive[:-1][follows[1:]]
+    return arc + np.repeat(base, np.diff(offsets)), base
 
 
 def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
@@ -542,14 +563,20 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
     piece, lo, hi = split_intervals(totals, cfg.polyline_max_length_m)
     q_bounds = np.searchsorted(seg_of, np.arange(n_seg + 1))  # clipped polylines of each segment
     k_bounds = np.searchsorted(piece, q_bounds)  # their intervals
+    key, base = _segment_keys(off, arc, totals, seg_of, n_seg)
+    steps = np.linspace(0.0, 1.0, cfg.polyline_points)[None, :]
+    q_all = base[piece, None] + lo[:, None] + (hi - lo)[:, None] * steps  # as `resample_intervals`
     kept, res_of = [], []
     for s in range(n_seg):
         q0, q1, k0, k1 = q_bounds[s], q_bounds[s + 1], k_bounds[s], k_bounds[s + 1]
         p0, p1 = off[q0], off[q1]
-        sp, slo, shi = piece[k0:k1] - q0, lo[k0:k1], hi[k0:k1]
-        res = resample_intervals(pts[p0:p1], off[q0:q1 + 1] - p0, sp, slo, shi, cfg.polyline_points,
-                                 arc[p0:p1])
         keep = np.arange(k0, k1)
+        if k1 == k0:
+            kept.append(keep)
+            continue
+        # `resample_intervals` on the segment's own polylines (np.interp over its keys alone)
+        q, ks = q_all[k0:k1], key[p0:p1]
+        res = np.stack([np.interp(q, ks, pts[p0:p1, 0]), np.interp(q, ks, pts[p0:p1, 1])], axis=-1)
         if k1 - k0 > cfg.max_polylines:  # as `_prepare`: the nearest to the agents (or the origin)
             agent_xy, origin = agent_xy_of[s], origins[s]
             if len(agent_xy):
@@ -571,14 +598,25 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
     arc2 = _segment_arc(pts2, off2, kept_seg, n_seg)
     totals2 = polyline_lengths(pts2, off2, arc2)
     m_bounds = np.searchsorted(kept_seg, np.arange(n_seg + 1))
-    poses = []
+    # `pose_at_middle` of every kept piece over its whole length, on its segment's own keys
+    key2, base2 = _segment_keys(off2, arc2, totals2, kept_seg, n_seg)
+    q_mid = base2 + 0.5 * (np.zeros(len(totals2)) + totals2)
+    x_mid, y_mid = np.zeros(len(q_mid)), np.zeros(len(q_mid))
+    i_mid = np.zeros(len(q_mid), dtype=np.int64)
     for s in range(n_seg):
         m0, m1 = m_bounds[s], m_bounds[s + 1]
+        if m1 == m0:
+            continue
         p0, p1 = off2[m0], off2[m1]
-        m = m1 - m0
-        poses.append(pose_at_middle(pts2[p0:p1], off2[m0:m1 + 1] - p0, np.arange(m), np.zeros(m),
-                                    totals2[m0:m1], arc2[p0:p1]))
-    pose_m = np.concatenate(poses)
+        ks, q = key2[p0:p1], q_mid[m0:m1]
+        x_mid[m0:m1], y_mid[m0:m1] = np.interp(q, ks, pts2[p0:p1, 0]), np.interp(q, ks, pts2[p0:p1, 1])
+        i_mid[m0:m1] = np.searchsorted(ks, q, side="right") - 1 + p0
+    first, last = off2[:-1], off2[1:] - 1
+    i_mid = np.clip(i_mid, first, np.maximum(first, last - 1))
+    j_mid = np.minimum(i_mid + 1, last)
+    direction = np.where(j_mid > i_mid,
+                         np.arctan2(pts2[j_mid, 1] - pts2[i_mid, 1], pts2[j_mid, 0] - pts2[i_mid, 0]), 0.0)
+    pose_m = np.stack([x_mid, y_mid, direction], axis=-1)
     map_points = to_local(res_all, pose_m)
     map_pose = np.concatenate([pose_m[:, :2] - origins[kept_seg], pose_m[:, 2:]], axis=-1)
     map_attr = np.zeros((len(kept_types), MAP_ATTR_DIM))
