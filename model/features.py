@@ -466,37 +466,57 @@ def scene_origin(x_last: np.ndarray, y_last: np.ndarray, present: np.ndarray) ->
     return np.array([x_last[sel].mean(), y_last[sel].mean()])
 
 
-def _agent_arrays(seg: Segment) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
-    """One segment's agent inputs, plus its agents' poses, presence and scene origin."""
-    n = seg.num_agents
-    idx = _last_valid_index(seg.valid) if n else np.zeros(0, dtype=int)
-    rows = np.arange(n)
-    pose = (
-        np.stack([seg.x[rows, idx], seg.y[rows, idx], seg.heading[rows, idx]], axis=-1)
-        if n
-        else np.zeros((0, 3))
-    )
-    present = seg.valid[:, -1] if n else np.zeros(0, dtype=bool)
-    origin = scene_origin(pose[:, 0], pose[:, 1], present)
-    xy = np.stack([seg.x, seg.y], axis=-1)  # (N, H, 2)
+def _agent_arrays(segs: Sequence[Segment]) -> list[tuple[dict[str, np.ndarray], np.ndarray, np.ndarray,
+                                                          np.ndarray]]:
+    """Every segment's agent inputs, plus its agents' poses, presence and scene origin: the
+    element-wise transforms run once over all segments' agents, the origin (a mean) per segment."""
+    counts = [seg.num_agents for seg in segs]
+    bounds = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    cat = {name: np.concatenate([getattr(seg, name) for seg in segs])
+           for name in ("x", "y", "vx", "vy", "heading", "valid")}
+    valid = cat["valid"]
+    total = len(valid)
+    idx = _last_valid_index(valid) if total else np.zeros(0, dtype=int)
+    rows = np.arange(total)
+    pose = np.stack([cat["x"][rows, idx], cat["y"][rows, idx], cat["heading"][rows, idx]], axis=-1)
+    present = valid[:, -1] if total else np.zeros(0, dtype=bool)
+    origins = [scene_origin(pose[a:b, 0], pose[a:b, 1], present[a:b])
+               for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    origin_of = np.repeat(np.array(origins).reshape(-1, 2), counts, axis=0)
+    xy = np.stack([cat["x"], cat["y"]], axis=-1)  # (N, H, 2)
     local_xy = to_local(xy, pose)
-    local_v = rotate(np.stack([seg.vx, seg.vy], axis=-1), -pose[:, 2:3])
-    dh = seg.heading - pose[:, 2:3]
+    local_v = rotate(np.stack([cat["vx"], cat["vy"]], axis=-1), -pose[:, 2:3])
+    dh = cat["heading"] - pose[:, 2:3]
     hist = np.concatenate([local_xy, local_v, np.cos(dh)[..., None], np.sin(dh)[..., None]], axis=-1)
-    hist = np.where(seg.valid[..., None], hist, 0.0)
-    scene_pose = np.concatenate([pose[:, :2] - origin, wrap_angle(pose[:, 2:3])], axis=-1)
-    attr = np.zeros((n, AGENT_ATTR_DIM))
-    attr[:, 0], attr[:, 1] = seg.length, seg.width
-    for i, t in enumerate(seg.agent_types):
-        attr[i, 2 + AGENT_TYPES.index(t)] = 1.0
-    arrays = {
-        "agent_hist": hist,
-        "agent_hist_mask": seg.valid.copy(),
-        "agent_pose": scene_pose,
-        "agent_attr": attr,
-        "agent_mask": present.copy(),
-    }
-    return arrays, pose, present, origin
+    hist = np.where(valid[..., None], hist, 0.0)
+    scene_pose = np.concatenate([pose[:, :2] - origin_of, wrap_angle(pose[:, 2:3])], axis=-1)
+    attr = np.zeros((total, AGENT_ATTR_DIM))
+    attr[:, 0] = np.concatenate([seg.length for seg in segs])
+    attr[:, 1] = np.concatenate([seg.width for seg in segs])
+    attr[rows, [2 + AGENT_TYPES.index(t) for seg in segs for t in seg.agent_types]] = 1.0
+    out = []
+    for (a, b), origin in zip(zip(bounds[:-1], bounds[1:], strict=True), origins, strict=True):
+        arrays = {
+            "agent_hist": hist[a:b],
+            "agent_hist_mask": valid[a:b].copy(),
+            "agent_pose": scene_pose[a:b],
+            "agent_attr": attr[a:b],
+            "agent_mask": present[a:b].copy(),
+        }
+        out.append((arrays, pose[a:b], present[a:b], origin))
+    return out
+
+
+def _flatten_validated(polylines: Sequence[Polyline]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """`_flatten` of a validated segment's polylines (points already (P, 2) float64 arrays, so
+    none is converted on its own)."""
+    if not polylines:
+        return np.zeros((0, 2)), np.zeros(1, dtype=np.int64), []
+    pts = [pl.points for pl in polylines]
+    off = np.zeros(len(pts) + 1, dtype=np.int64)
+    off[1:] = np.cumsum([len(p) for p in pts])
+    flat, off = drop_repeated_points(np.concatenate(pts, axis=0).astype(np.float64, copy=False), off)
+    return flat, off, [pl.type for pl in polylines]
 
 
 def _cumsum_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -555,7 +575,7 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
     disk); only the per-segment arc-length interpolation (resampling, mid poses) loops."""
     n_seg = len(polylines_of)
     seg_of_input = np.repeat(np.arange(n_seg), [len(p) for p in polylines_of])
-    pts, off, types = _flatten([pl for polys in polylines_of for pl in polys])
+    pts, off, types = _flatten_validated([pl for polys in polylines_of for pl in polys])
     pts, off, parent = clip_to_disk(pts, off, origins[seg_of_input], cfg.map_radius_m)
     seg_of = seg_of_input[parent]  # segment of every clipped piece (non-decreasing)
     arc = _segment_arc(pts, off, seg_of, n_seg)
@@ -635,12 +655,10 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
 def _segments_arrays(segs: Sequence[Segment], cfg: FeatureConfig) -> list[tuple[dict[str, np.ndarray],
                                                                                 SceneFrame]]:
     """Network input arrays (unpadded) and SceneFrame of every (validated) segment."""
-    agent_parts, origins, agent_xy_of = [], [], []
-    for seg in segs:
-        arrays, pose, present, origin = _agent_arrays(seg)
-        agent_parts.append((arrays, pose, present, origin))
-        origins.append(origin)
-        agent_xy_of.append(pose[present, :2] if present.any() else pose[:, :2])
+    agent_parts = _agent_arrays(segs)
+    origins = [origin for _a, _p, _v, origin in agent_parts]
+    agent_xy_of = [pose[present, :2] if present.any() else pose[:, :2]
+                   for _a, pose, present, _o in agent_parts]
     maps = _map_arrays([seg.polylines for seg in segs], np.array(origins).reshape(-1, 2), agent_xy_of, cfg)
     out = []
     for seg, (arrays, pose, present, origin), map_part in zip(segs, agent_parts, maps, strict=True):

@@ -594,8 +594,13 @@ def test_batched_map_features_with_empty_maps_and_no_agents():
     far = make_segment(rng, n=2, n_poly=4, sid="far")
     for pl in far.polylines:
         pl.points = pl.points + 1e3  # nothing within the disk
-    _assert_same_segment_arrays([empty] + segs + [far])
+    h = CFG.history
+    nobody = Segment(id="nobody", dt=0.1, agent_ids=[], agent_types=[], length=np.zeros(0), width=np.zeros(0),
+                     x=np.zeros((0, h)), y=np.zeros((0, h)), vx=np.zeros((0, h)), vy=np.zeros((0, h)),
+                     heading=np.zeros((0, h)), valid=np.zeros((0, h), bool), polylines=segs[0].polylines)
+    _assert_same_segment_arrays([empty] + segs + [far, nobody])
     _assert_same_segment_arrays([empty])
+    _assert_same_segment_arrays([nobody])
 
 
 def test_batched_map_features_equal_the_reference_on_real_windows(data_root):
