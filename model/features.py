@@ -526,6 +526,8 @@ def _cumsum_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     z = len(values)
     if z == 0:
         return np.zeros(0)
+    if len(sizes) == 1:  # one segment (the service's batches of one)
+        return np.cumsum(values)
     first = np.cumsum(sizes) - sizes
     width = int(sizes.max())
     if len(sizes) * width > 8 * z + 4096:
@@ -549,7 +551,8 @@ def _segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray, n_
     d[1:] = np.hypot(points[1:, 0] - points[:-1, 0], points[1:, 1] - points[:-1, 1])
     starts = offsets[:-1][counts > 0]
     d[starts] = 0.0
-    c = _cumsum_per_group(d, np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64))
+    c = np.cumsum(d) if n_seg == 1 else _cumsum_per_group(
+        d, np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64))
     return c - np.repeat(c[starts], counts[counts > 0])
 
 
@@ -559,6 +562,9 @@ def _segment_keys(offsets: np.ndarray, arc: np.ndarray, totals: np.ndarray, seg_
     point its segment-local key, per polyline its segment-local base (bit for bit)."""
     if len(totals) == 0:
         return np.zeros(len(arc)), np.zeros(0)
+    if n_seg == 1:
+        base = np.concatenate([[0.0], np.cumsum(totals + 1.0)[:-1]])
+        return arc + np.repeat(base, np.diff(offsets)), base
     inclusive = _cumsum_per_group(totals + 1.0, np.bincount(seg_of, minlength=n_seg).astype(np.int64))
     base = np.zeros(len(totals))
     follows = np.zeros(len(totals), dtype=bool)
@@ -576,7 +582,8 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
     n_seg = len(polylines_of)
     seg_of_input = np.repeat(np.arange(n_seg), [len(p) for p in polylines_of])
     pts, off, types = _flatten_validated([pl for polys in polylines_of for pl in polys])
-    pts, off, parent = clip_to_disk(pts, off, origins[seg_of_input], cfg.map_radius_m)
+    centres = origins[0] if n_seg == 1 else origins[seg_of_input]  # one disk, or one per polyline
+    pts, off, parent = clip_to_disk(pts, off, centres, cfg.map_radius_m)
     seg_of = seg_of_input[parent]  # segment of every clipped piece (non-decreasing)
     arc = _segment_arc(pts, off, seg_of, n_seg)
     totals = polyline_lengths(pts, off, arc)

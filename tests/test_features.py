@@ -612,6 +612,8 @@ def test_batched_map_features_equal_the_reference_on_real_windows(data_root):
     assert sum(len(s.polylines) for s in segs) > 1000
     for lo in range(0, len(segs), 32):
         _assert_same_segment_arrays(segs[lo:lo + 32])
+    for seg in segs[::16]:  # batches of one (the service) take the single-segment shortcuts
+        _assert_same_segment_arrays([seg])
 
 
 def test_batched_map_features_equal_the_reference_with_a_whole_real_map(data_root):
