@@ -316,6 +316,10 @@ def prepare_polylines(
 # --------------------------------------------------------------------------------------------
 
 
+_POLYLINE_TYPE_SET = frozenset(POLYLINE_TYPES)
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _coordinates_ok(points: np.ndarray, cfg: FeatureConfig) -> bool:
     return bool(np.isfinite(points).all()) and not np.abs(points).max() > cfg.max_coordinate_m
 
@@ -386,24 +390,32 @@ def validate_segment(segment: Segment, cfg: FeatureConfig) -> ValidatedSegment:
     pad = cfg.history - h_in
     valid = np.zeros((n, cfg.history), dtype=bool)
     valid[:, pad:] = raw_valid.astype(bool)
-    arrays = {}
-    for name in ("x", "y", "vx", "vy", "heading"):
+    names = ("x", "y", "vx", "vy", "heading")
+    full = np.zeros((len(names), n, cfg.history))
+
+    def check_values(upto: int) -> None:
+        # the first non-finite / out-of-range observed value of the first `upto` arrays, in the
+        # order (array, agent, frame) that a check array by array would meet it
+        bad = valid & ~np.isfinite(full[:upto])
+        bad[:2] |= valid & (np.abs(full[:min(2, upto)]) > cfg.max_coordinate_m)
+        if bad.any():
+            k, i, t = np.argwhere(bad)[0]
+            raise fail(f"agents[{i}].{names[k]}[{t - pad}]", f"invalid value {full[k, i, t]}")
+
+    for k, name in enumerate(names):
         try:
             a = np.asarray(getattr(segment, name), dtype=np.float64)
         except (TypeError, ValueError):
+            check_values(k)  # an earlier array's bad value comes first
             raise fail(name, "must be numeric") from None
         if a.shape != (n, h_in) and not (n == 0 and a.size == 0):
+            check_values(k)
             raise fail(name, f"expected shape ({n}, {h_in}) like valid, got {a.shape}")
-        full = np.zeros((n, cfg.history))
         if n:
-            full[:, pad:] = a
-        bad = valid & ~np.isfinite(full)
-        if name in ("x", "y"):
-            bad |= valid & (np.abs(full) > cfg.max_coordinate_m)
-        if bad.any():
-            i, t = np.argwhere(bad)[0]
-            raise fail(f"agents[{i}].{name}[{t - pad}]", f"invalid value {full[i, t]}")
-        arrays[name] = np.where(valid, full, 0.0)
+            full[k, :, pad:] = a
+    check_values(len(names))
+    cleaned = np.where(valid, full, 0.0)
+    arrays = {name: cleaned[k] for k, name in enumerate(names)}
     no_obs = np.flatnonzero(~valid.any(axis=1))
     if no_obs.size:
         raise fail(f"agents[{no_obs[0]}].valid", "the agent has no observed history frame")
@@ -416,6 +428,11 @@ def validate_segment(segment: Segment, cfg: FeatureConfig) -> ValidatedSegment:
             raise fail(f"polylines[{j}].points", "contains a non-finite or out-of-range coordinate")
 
     for j, pl in enumerate(segment.polylines):
+        pts = pl.points
+        if (isinstance(pl.type, str) and pl.type in _POLYLINE_TYPE_SET and type(pts) is np.ndarray
+                and pts.dtype == _FLOAT64 and pts.ndim == 2 and pts.shape[1] == 2 and pts.shape[0] >= 2):
+            polylines.append(Polyline(pl.type, pts))  # already what the checks below would make of it
+            continue
         if pl.type not in POLYLINE_TYPES:
             check_coordinates()  # an earlier polyline's error comes first
             raise fail(

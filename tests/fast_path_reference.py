@@ -8,6 +8,7 @@ exactly the same outputs on random and real inputs.
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 
@@ -16,7 +17,11 @@ from model.features import (
     AGENT_TYPES,
     MAP_ATTR_DIM,
     POLYLINE_TYPES,
+    Polyline,
     SceneFrame,
+    SegmentError,
+    ValidatedSegment,
+    _coordinates_ok,
     _last_valid_index,
     _prepare,
     rotate,
@@ -28,6 +33,7 @@ from model.future_ssm import FUTURE_CONFLICTS, MIN_TTC_S, FutureSSM, _empty, exp
 from model.polylines import drop_repeated_points, local_arc_length, polyline_lengths, pose_at_middle
 from risk_labels.conflict_rule import ConflictConfig, WindowTracks, pair_pet, parallel_sideswipe
 from risk_labels.geometry import ttc_boxes
+from risk_labels.types import normalise_agent_type
 
 
 def pair_frame_ttc_reference(tracks: WindowTracks, i: np.ndarray, j: np.ndarray,
@@ -218,6 +224,123 @@ def segment_arrays_reference(seg, cfg):
         segment=seg,
     )
     return arrays, frame
+
+
+def validate_segment_reference(segment, cfg):
+    """`model.features.validate_segment` before the five history arrays were checked in one pass
+    and conforming polylines skipped the per-polyline conversion."""
+    sid = getattr(segment, "id", "?")
+
+    def fail(field: str, why: str) -> SegmentError:
+        return SegmentError(sid, field, why)
+
+    if not isinstance(segment.id, str) or not segment.id:
+        raise fail("id", "must be a non-empty string")
+    try:
+        dt = float(segment.dt)
+    except (TypeError, ValueError):
+        raise fail("dt", f"must be a number, got {segment.dt!r}") from None
+    if not math.isfinite(dt) or abs(dt - cfg.dt) > cfg.dt_tolerance:
+        raise fail("dt", f"{dt} s differs from the model's sampling period {cfg.dt} s")
+    ids = [str(a) for a in segment.agent_ids]
+    n = len(ids)
+    if n > cfg.max_agents:
+        raise fail("agents", f"{n} agents exceed max_agents={cfg.max_agents}")
+    if len(set(ids)) != n:
+        dup = next(a for a in ids if ids.count(a) > 1)
+        raise fail("agent_ids", f"duplicate agent id {dup!r}")
+    if len(segment.agent_types) != n:
+        raise fail("agent_types", f"has {len(segment.agent_types)} entries for {n} agents")
+    types = []
+    for i, t in enumerate(segment.agent_types):
+        try:
+            types.append(normalise_agent_type(t))
+        except ValueError as exc:
+            raise fail(f"agents[{i}].type", str(exc)) from None
+
+    def vector(name: str) -> np.ndarray:
+        try:
+            v = np.asarray(getattr(segment, name), dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise fail(name, "must be numeric") from None
+        if v.shape != (n,):
+            raise fail(name, f"expected {n} values, got shape {v.shape}")
+        bad = np.flatnonzero(~np.isfinite(v) | (v <= 0))
+        if bad.size:
+            raise fail(f"agents[{bad[0]}].{name}", f"must be a positive finite number, got {v[bad[0]]}")
+        return v
+
+    length, width = vector("length"), vector("width")
+    raw_valid = np.asarray(segment.valid)
+    if n == 0 and raw_valid.size == 0:
+        raw_valid = np.zeros((0, cfg.history), dtype=bool)
+    if raw_valid.ndim != 2 or raw_valid.shape[0] != n:
+        raise fail("valid", f"expected shape ({n}, H), got {raw_valid.shape}")
+    h_in = raw_valid.shape[1] if n else cfg.history
+    if not 1 <= h_in <= cfg.history:
+        raise fail("valid", f"{h_in} history frames; the model takes 1..{cfg.history}")
+    pad = cfg.history - h_in
+    valid = np.zeros((n, cfg.history), dtype=bool)
+    valid[:, pad:] = raw_valid.astype(bool)
+    arrays = {}
+    for name in ("x", "y", "vx", "vy", "heading"):
+        try:
+            a = np.asarray(getattr(segment, name), dtype=np.float64)
+        except (TypeError, ValueError):
+            raise fail(name, "must be numeric") from None
+        if a.shape != (n, h_in) and not (n == 0 and a.size == 0):
+            raise fail(name, f"expected shape ({n}, {h_in}) like valid, got {a.shape}")
+        full = np.zeros((n, cfg.history))
+        if n:
+            full[:, pad:] = a
+        bad = valid & ~np.isfinite(full)
+        if name in ("x", "y"):
+            bad |= valid & (np.abs(full) > cfg.max_coordinate_m)
+        if bad.any():
+            i, t = np.argwhere(bad)[0]
+            raise fail(f"agents[{i}].{name}[{t - pad}]", f"invalid value {full[i, t]}")
+        arrays[name] = np.where(valid, full, 0.0)
+    no_obs = np.flatnonzero(~valid.any(axis=1))
+    if no_obs.size:
+        raise fail(f"agents[{no_obs[0]}].valid", "the agent has no observed history frame")
+    polylines: list[Polyline] = []
+
+    def check_coordinates() -> None:
+        # one array pass over all polylines checked so far; the loop only finds which one failed
+        if polylines and not _coordinates_ok(np.concatenate([pl.points for pl in polylines]), cfg):
+            j = next(j for j, pl in enumerate(polylines) if not _coordinates_ok(pl.points, cfg))
+            raise fail(f"polylines[{j}].points", "contains a non-finite or out-of-range coordinate")
+
+    for j, pl in enumerate(segment.polylines):
+        if pl.type not in POLYLINE_TYPES:
+            check_coordinates()  # an earlier polyline's error comes first
+            raise fail(
+                f"polylines[{j}].type",
+                f"unknown type {pl.type!r}; expected one of {', '.join(POLYLINE_TYPES)}",
+            )
+        try:
+            pts = np.asarray(pl.points, dtype=np.float64)
+        except (TypeError, ValueError):
+            check_coordinates()
+            raise fail(f"polylines[{j}].points", "must be numeric [[x, y], ...]") from None
+        if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
+            check_coordinates()
+            raise fail(
+                f"polylines[{j}].points", f"expected at least 2 points of shape (P, 2), got {pts.shape}"
+            )
+        polylines.append(Polyline(pl.type, pts))
+    check_coordinates()
+    return ValidatedSegment(
+        id=segment.id,
+        dt=dt,
+        agent_ids=ids,
+        agent_types=types,
+        length=length,
+        width=width,
+        valid=valid,
+        polylines=polylines,
+        **arrays,
+    )
 
 
 # --- real inputs for the oracle tests ---

@@ -628,3 +628,105 @@ def test_batched_map_features_equal_the_reference_with_a_whole_real_map(data_roo
     segs = [dataclasses.replace(w.segment, polylines=polys) for w in recording_windows(str(path))[:40:4]]
     assert len(polys) > CFG.max_polylines
     _assert_same_segment_arrays(segs)
+
+
+# --- validate_segment's one-pass history checks and polyline fast path == the reference ---
+
+
+def _validated_equal(got, want):
+    assert type(got) is type(want)
+    for field in dataclasses.fields(want):
+        g, w = getattr(got, field.name), getattr(want, field.name)
+        if field.name == "polylines":
+            assert len(g) == len(w)
+            for pg, pw in zip(g, w, strict=True):
+                assert pg.type == pw.type and pg.points.dtype == pw.points.dtype
+                assert np.array_equal(pg.points, pw.points)
+        elif isinstance(w, np.ndarray):
+            assert g.dtype == w.dtype and g.shape == w.shape and np.array_equal(g, w), field.name
+        else:
+            assert g == w, field.name
+
+
+def _same_validation(seg, cfg=CFG):
+    from fast_path_reference import validate_segment_reference
+
+    try:
+        want = validate_segment_reference(seg, cfg)
+    except SegmentError as exc:
+        with pytest.raises(SegmentError) as got:
+            validate_segment(seg, cfg)
+        assert str(got.value) == str(exc) and (got.value.field, got.value.reason) == (exc.field, exc.reason)
+        return str(exc)
+    _validated_equal(validate_segment(seg, cfg), want)
+    return None
+
+
+def _broken(rng, how):
+    seg = make_segment(rng, n=5, n_poly=6)
+    if how == "nan_x":
+        seg.x[2, 5] = np.nan
+    elif how == "nan_x_and_inf_vy":  # the first array's error wins
+        seg.x[3, 7], seg.vy[0, 1] = np.nan, np.inf
+    elif how == "nan_in_unobserved_frame":  # ignored: frame 0 of agent 1 is not valid
+        seg.heading[1, 0] = np.nan
+    elif how == "huge_y":
+        seg.y[4, 9] = 2e6
+    elif how == "huge_vx":  # only x, y have a range
+        seg.vx[4, 9] = 2e6
+    elif how == "nan_x_then_bad_vy_shape":  # an earlier array's bad value comes before a later shape error
+        seg.x[0, 9], seg.vy = np.nan, seg.vy[:, :3]
+    elif how == "bad_vy_shape":
+        seg.vy = seg.vy[:, :3]
+    elif how == "nan_y_then_text_heading":
+        seg.y[1, 9], seg.heading = np.nan, [["a"] * 10] * 5
+    elif how == "text_heading":
+        seg.heading = [["a"] * 10] * 5
+    elif how == "short_history":
+        for name in ("x", "y", "vx", "vy", "heading", "valid"):
+            setattr(seg, name, getattr(seg, name)[:, 4:])
+    elif how == "polyline_lists":
+        seg.polylines[1].points = seg.polylines[1].points.tolist()
+    elif how == "polyline_float32":
+        seg.polylines[2].points = seg.polylines[2].points.astype(np.float32)
+    elif how == "polyline_big_endian":
+        seg.polylines[2].points = seg.polylines[2].points.astype(">f8")
+    elif how == "polyline_unknown_type":
+        seg.polylines[3].type = "river"
+    elif how == "polyline_unhashable_type":
+        seg.polylines[3].type = ["lane_solid"]
+    elif how == "polyline_nan_then_bad_type":  # the coordinates of earlier polylines are checked first
+        seg.polylines[1].points[0, 0] = np.nan
+        seg.polylines[4].type = "river"
+    elif how == "polyline_one_point":
+        seg.polylines[0].points = seg.polylines[0].points[:1]
+    elif how == "polyline_3d":
+        seg.polylines[5].points = np.ones((4, 3))
+    elif how == "polyline_huge":
+        seg.polylines[5].points[1, 1] = 5e6
+    return seg
+
+
+@pytest.mark.parametrize("how", [
+    "nan_x", "nan_x_and_inf_vy", "nan_in_unobserved_frame", "huge_y", "huge_vx", "nan_x_then_bad_vy_shape",
+    "bad_vy_shape", "nan_y_then_text_heading", "text_heading", "short_history", "polyline_lists",
+    "polyline_float32", "polyline_big_endian", "polyline_unknown_type", "polyline_unhashable_type",
+    "polyline_nan_then_bad_type", "polyline_one_point", "polyline_3d", "polyline_huge",
+])
+def test_validate_segment_equals_the_reference_on_broken_segments(how):
+    message = _same_validation(_broken(np.random.default_rng(31), how))
+    accepted = {"nan_in_unobserved_frame", "huge_vx", "short_history", "polyline_lists", "polyline_float32",
+                "polyline_big_endian"}
+    assert (message is None) == (how in accepted), message
+
+
+def test_validate_segment_equals_the_reference_on_valid_and_real_segments(data_root):
+    from fast_path_reference import recording_windows
+
+    rng = np.random.default_rng(32)
+    for _ in range(20):
+        seg = make_segment(rng, n=int(rng.integers(1, 12)), n_poly=int(rng.integers(0, 70)))
+        assert _same_validation(seg) is None
+    path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
+    for w in recording_windows(str(path))[:40]:
+        assert _same_validation(w.segment) is None
