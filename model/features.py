@@ -878,15 +878,21 @@ def decode_outputs(
         if head.shape != (b, n_pad):
             raise ValueError(f"decode_outputs: conflict_logit shape {head.shape}, expected {(b, n_pad)}")
     k = k_all if top_k is None else max(1, min(int(top_k), k_all))
-    every = [to_global(traj[i, :fr.num_agents], fr.agent_pose[:, None, :]) if fr.num_agents
-             else np.zeros((0, k_all, traj.shape[3], 2)) for i, fr in enumerate(frames)]  # (n, K, F, 2)
+    # element-wise over the whole batch (padding rows get the identity pose), then sliced per segment
+    poses = np.zeros((b, n_pad, 3))
+    for i, fr in enumerate(frames):
+        poses[i, :fr.num_agents] = fr.agent_pose[:n_pad]
+    glob_all = to_global(traj, poses[:, :, None, :])  # (B, N, K, F, 2) in the input frame
+    every = [glob_all[i, :fr.num_agents] for i, fr in enumerate(frames)]  # (n, K, F, 2)
+    risk_all = target_to_risk(risk, cfg)  # (B, N, K, F) label units
+    orders = np.argsort(-probs, axis=1, kind="stable")[:, :k]
     ssms = _future_measures(frames, every, probs, cfg)
     last_ttc = _last_frame_ttc(frames)
     results = []
     for i, fr in enumerate(frames):
-        order = np.argsort(-probs[i], kind="stable")[:k]
+        order = orders[i]
         n = fr.num_agents
-        risk_units = target_to_risk(risk[i, :n], cfg)  # (n, K, F)
+        risk_units = risk_all[i, :n]  # (n, K, F)
         weighted = np.einsum("k,nkf->nf", probs[i], risk_units)
         glob = every[i][:, order]
         real = fr.agent_valid

@@ -730,3 +730,33 @@ def test_validate_segment_equals_the_reference_on_valid_and_real_segments(data_r
     path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
     for w in recording_windows(str(path))[:40]:
         assert _same_validation(w.segment) is None
+
+
+def test_batch_wide_decode_transforms_equal_the_per_segment_ones(data_root):
+    """Trajectories, risks and mode order that decode_outputs now computes for the whole batch at
+    once equal the per-segment expressions it used before, bit for bit."""
+    from fast_path_reference import recording_windows
+
+    from model.features import softmax
+
+    path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
+    segs = [w.segment for w in recording_windows(str(path))[:24]]
+    feats, frames = build_features(segs, CFG)
+    rng = np.random.default_rng(5)
+    b, n_pad = feats["agent_mask"].shape
+    k_modes = 6
+    traj = rng.normal(0, 10, (b, n_pad, k_modes, CFG.future, 2)).astype(np.float32)
+    risk = rng.normal(0, 1, (b, n_pad, k_modes, CFG.future)).astype(np.float32)
+    logits = rng.normal(0, 2, (b, k_modes)).astype(np.float32)
+    logits[3] = logits[3, 0]  # ties: the stable order
+    results = decode_outputs(frames, traj, risk, logits, top_k=3, cfg=CFG)
+    probs = softmax(logits, axis=-1)
+    for i, (fr, res) in enumerate(zip(frames, results, strict=True)):
+        order = np.argsort(-probs[i], kind="stable")[:3]
+        assert np.array_equal(res["modes"], order)
+        n = fr.num_agents
+        glob = to_global(np.asarray(traj[i, :n], np.float64), fr.agent_pose[:, None, :])[:, order]
+        weighted = np.einsum("k,nkf->nf", probs[i], target_to_risk(np.asarray(risk[i, :n], np.float64), CFG))
+        for a, agent in enumerate(res["agents"]):
+            assert np.array_equal(agent["trajectories"], glob[a])
+            assert np.array_equal(agent["risk"], weighted[a])
