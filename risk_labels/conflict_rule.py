@@ -158,6 +158,9 @@ def vehicle_pairs(tracks: WindowTracks, cfg: ConflictConfig) -> tuple[np.ndarray
     return idx[i], idx[j]
 
 
+_CULL_MIN_ENTRIES = 16384  # (pair, frame) entries from which `pair_frame_ttc` culls pairs first
+
+
 def _boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon: float) -> np.ndarray:
     """(P,) False for pairs whose centres can never come within the two circumradii at any
     future frame within the horizon: a conservative cull of `pair_frame_ttc`'s per-frame test.
@@ -211,7 +214,10 @@ def pair_frame_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: Conf
     i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
     horizon = cfg.ttc_horizon_s
     ttc = np.full((i.size, x.shape[1]), np.inf)
-    rows = np.flatnonzero(_boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon))
+    if i.size * x.shape[1] >= _CULL_MIN_ENTRIES:
+        rows = np.flatnonzero(_boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon))
+    else:  # a few pairs (a batch of one): the cull's own calls would cost more than they save
+        rows = np.arange(i.size)
     if rows.size == 0:
         return ttc
     ii, jj = i[rows], j[rows]

@@ -227,6 +227,16 @@ def test_fast_equals_reference_on_real_windows(gl_recording_path):
 # --- the swept-box pre-cull of pair_frame_ttc only skips work: exactly the old per-frame TTC ---
 
 
+@pytest.fixture(params=["culled", "default"])
+def cull(request, monkeypatch):
+    """Run with the pair cull forced on for any size, and with the default size threshold."""
+    import risk_labels.conflict_rule as rule
+
+    if request.param == "culled":
+        monkeypatch.setattr(rule, "_CULL_MIN_ENTRIES", 0)
+    return request.param
+
+
 def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     i, j = np.triu_indices(n, k=1)
     return i.astype(np.int64), j.astype(np.int64)
@@ -234,7 +244,7 @@ def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize("horizon", [10.0, 4.0, 0.5])
 @pytest.mark.parametrize("seed", range(8))
-def test_pair_frame_ttc_equals_the_unculled_reference_on_random_windows(seed, horizon):
+def test_pair_frame_ttc_equals_the_unculled_reference_on_random_windows(seed, horizon, cull):
 
     tracks = _random_tracks(100 + seed, 14)
     cfg = ConflictConfig(ttc_horizon_s=horizon)
@@ -244,7 +254,7 @@ def test_pair_frame_ttc_equals_the_unculled_reference_on_random_windows(seed, ho
     assert np.isfinite(ref).any()  # the comparison saw closing pairs, not only culled ones
 
 
-def test_pair_frame_ttc_cull_keeps_pairs_at_the_edge_of_reach():
+def test_pair_frame_ttc_cull_keeps_pairs_at_the_edge_of_reach(cull):
     """Two agents whose centres pass exactly one reach sum apart (and a hair closer / further)."""
 
     reach = math.hypot(4.5, 1.8)  # sum of the two half diagonals
@@ -261,7 +271,7 @@ def test_pair_frame_ttc_cull_keeps_pairs_at_the_edge_of_reach():
         assert kept[0] == (gap <= reach * (1 + 1e-6))  # kept up to the reach (plus margin), culled beyond
 
 
-def test_pair_frame_ttc_cull_with_unobserved_and_nan_frames():
+def test_pair_frame_ttc_cull_with_unobserved_and_nan_frames(cull):
 
     tracks = _random_tracks(7, 10)
     tracks.valid[3, H:] = False  # never observed in the future
@@ -275,7 +285,7 @@ def test_pair_frame_ttc_cull_with_unobserved_and_nan_frames():
     assert np.array_equal(fast, ref)
 
 
-def test_pair_frame_ttc_equals_the_reference_on_real_windows(gl_recording_path):
+def test_pair_frame_ttc_equals_the_reference_on_real_windows(gl_recording_path, cull):
     from risk_labels.recordings import load_recording
 
     rec = load_recording(gl_recording_path)
