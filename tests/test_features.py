@@ -760,3 +760,19 @@ def test_batch_wide_decode_transforms_equal_the_per_segment_ones(data_root):
         for a, agent in enumerate(res["agents"]):
             assert np.array_equal(agent["trajectories"], glob[a])
             assert np.array_equal(agent["risk"], weighted[a])
+
+
+def test_flat_clip_with_one_centre_per_polyline_equals_clipping_each_alone():
+    rng = np.random.default_rng(12)
+    polys = random_polylines(rng, q=60)
+    pts, off = flat(polys)
+    centres = np.array([p[0] for p in polys]) + rng.normal(0, 20, (len(polys), 2))  # in, out, crossing
+    got_pts, got_off, got_parent = P.clip_to_disk(pts, off, centres, 30.0)
+    pieces, parents = [], []
+    for q in range(len(polys)):
+        p, o, par = P.clip_to_disk(pts[off[q]:off[q + 1]], off[q:q + 2] - off[q], centres[q], 30.0)
+        pieces += [p[o[k]:o[k + 1]] for k in range(len(par))]
+        parents += [q] * len(par)
+    assert got_parent.tolist() == parents and len(set(parents)) >= 20
+    for k, piece in enumerate(pieces):
+        assert np.array_equal(got_pts[got_off[k]:got_off[k + 1]], piece)
