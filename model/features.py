@@ -25,7 +25,6 @@ from model.polylines import (
     interval_points_flat,
     local_arc_length,
     polyline_lengths,
-    pose_at_middle,
     resample_intervals,
     split_intervals,
 )
@@ -317,6 +316,10 @@ def prepare_polylines(
 # --------------------------------------------------------------------------------------------
 
 
+_POLYLINE_TYPE_SET = frozenset(POLYLINE_TYPES)
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _coordinates_ok(points: np.ndarray, cfg: FeatureConfig) -> bool:
     return bool(np.isfinite(points).all()) and not np.abs(points).max() > cfg.max_coordinate_m
 
@@ -387,24 +390,32 @@ def validate_segment(segment: Segment, cfg: FeatureConfig) -> ValidatedSegment:
     pad = cfg.history - h_in
     valid = np.zeros((n, cfg.history), dtype=bool)
     valid[:, pad:] = raw_valid.astype(bool)
-    arrays = {}
-    for name in ("x", "y", "vx", "vy", "heading"):
+    names = ("x", "y", "vx", "vy", "heading")
+    full = np.zeros((len(names), n, cfg.history))
+
+    def check_values(upto: int) -> None:
+        # the first non-finite / out-of-range observed value of the first `upto` arrays, in the
+        # order (array, agent, frame) that a check array by array would meet it
+        bad = valid & ~np.isfinite(full[:upto])
+        bad[:2] |= valid & (np.abs(full[:min(2, upto)]) > cfg.max_coordinate_m)
+        if bad.any():
+            k, i, t = np.argwhere(bad)[0]
+            raise fail(f"agents[{i}].{names[k]}[{t - pad}]", f"invalid value {full[k, i, t]}")
+
+    for k, name in enumerate(names):
         try:
             a = np.asarray(getattr(segment, name), dtype=np.float64)
         except (TypeError, ValueError):
+            check_values(k)  # an earlier array's bad value comes first
             raise fail(name, "must be numeric") from None
         if a.shape != (n, h_in) and not (n == 0 and a.size == 0):
+            check_values(k)
             raise fail(name, f"expected shape ({n}, {h_in}) like valid, got {a.shape}")
-        full = np.zeros((n, cfg.history))
         if n:
-            full[:, pad:] = a
-        bad = valid & ~np.isfinite(full)
-        if name in ("x", "y"):
-            bad |= valid & (np.abs(full) > cfg.max_coordinate_m)
-        if bad.any():
-            i, t = np.argwhere(bad)[0]
-            raise fail(f"agents[{i}].{name}[{t - pad}]", f"invalid value {full[i, t]}")
-        arrays[name] = np.where(valid, full, 0.0)
+            full[k, :, pad:] = a
+    check_values(len(names))
+    cleaned = np.where(valid, full, 0.0)
+    arrays = {name: cleaned[k] for k, name in enumerate(names)}
     no_obs = np.flatnonzero(~valid.any(axis=1))
     if no_obs.size:
         raise fail(f"agents[{no_obs[0]}].valid", "the agent has no observed history frame")
@@ -417,6 +428,11 @@ def validate_segment(segment: Segment, cfg: FeatureConfig) -> ValidatedSegment:
             raise fail(f"polylines[{j}].points", "contains a non-finite or out-of-range coordinate")
 
     for j, pl in enumerate(segment.polylines):
+        pts = pl.points
+        if (isinstance(pl.type, str) and pl.type in _POLYLINE_TYPE_SET and type(pts) is np.ndarray
+                and pts.dtype == _FLOAT64 and pts.ndim == 2 and pts.shape[1] == 2 and pts.shape[0] >= 2):
+            polylines.append(Polyline(pl.type, pts))  # already what the checks below would make of it
+            continue
         if pl.type not in POLYLINE_TYPES:
             check_coordinates()  # an earlier polyline's error comes first
             raise fail(
@@ -467,64 +483,224 @@ def scene_origin(x_last: np.ndarray, y_last: np.ndarray, present: np.ndarray) ->
     return np.array([x_last[sel].mean(), y_last[sel].mean()])
 
 
-def _segment_arrays(seg: Segment, cfg: FeatureConfig) -> tuple[dict[str, np.ndarray], SceneFrame]:
-    n = seg.num_agents
-    idx = _last_valid_index(seg.valid) if n else np.zeros(0, dtype=int)
-    rows = np.arange(n)
-    pose = (
-        np.stack([seg.x[rows, idx], seg.y[rows, idx], seg.heading[rows, idx]], axis=-1)
-        if n
-        else np.zeros((0, 3))
-    )
-    present = seg.valid[:, -1] if n else np.zeros(0, dtype=bool)
-    origin = scene_origin(pose[:, 0], pose[:, 1], present)
-    xy = np.stack([seg.x, seg.y], axis=-1)  # (N, H, 2)
+def _agent_arrays(segs: Sequence[Segment]) -> list[tuple[dict[str, np.ndarray], np.ndarray, np.ndarray,
+                                                          np.ndarray]]:
+    """Every segment's agent inputs, plus its agents' poses, presence and scene origin: the
+    element-wise transforms run once over all segments' agents, the origin (a mean) per segment."""
+    counts = [seg.num_agents for seg in segs]
+    bounds = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    cat = {name: np.concatenate([getattr(seg, name) for seg in segs])
+           for name in ("x", "y", "vx", "vy", "heading", "valid")}
+    valid = cat["valid"]
+    total = len(valid)
+    idx = _last_valid_index(valid) if total else np.zeros(0, dtype=int)
+    rows = np.arange(total)
+    pose = np.stack([cat["x"][rows, idx], cat["y"][rows, idx], cat["heading"][rows, idx]], axis=-1)
+    present = valid[:, -1] if total else np.zeros(0, dtype=bool)
+    origins = [scene_origin(pose[a:b, 0], pose[a:b, 1], present[a:b])
+               for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    origin_of = np.repeat(np.array(origins).reshape(-1, 2), counts, axis=0)
+    xy = np.stack([cat["x"], cat["y"]], axis=-1)  # (N, H, 2)
     local_xy = to_local(xy, pose)
-    local_v = rotate(np.stack([seg.vx, seg.vy], axis=-1), -pose[:, 2:3])
-    dh = seg.heading - pose[:, 2:3]
+    local_v = rotate(np.stack([cat["vx"], cat["vy"]], axis=-1), -pose[:, 2:3])
+    dh = cat["heading"] - pose[:, 2:3]
     hist = np.concatenate([local_xy, local_v, np.cos(dh)[..., None], np.sin(dh)[..., None]], axis=-1)
-    hist = np.where(seg.valid[..., None], hist, 0.0)
-    scene_pose = np.concatenate([pose[:, :2] - origin, wrap_angle(pose[:, 2:3])], axis=-1)
-    attr = np.zeros((n, AGENT_ATTR_DIM))
-    attr[:, 0], attr[:, 1] = seg.length, seg.width
-    for i, t in enumerate(seg.agent_types):
-        attr[i, 2 + AGENT_TYPES.index(t)] = 1.0
-    agent_xy = pose[present, :2] if present.any() else pose[:, :2]
-    kept_pts, kept_off, kept_types, res = _prepare(seg.polylines, origin, agent_xy, cfg)
-    m = len(kept_types)
-    pts, off = drop_repeated_points(kept_pts, kept_off)  # as _flatten would on the kept pieces
-    arc = local_arc_length(pts, off)
+    hist = np.where(valid[..., None], hist, 0.0)
+    scene_pose = np.concatenate([pose[:, :2] - origin_of, wrap_angle(pose[:, 2:3])], axis=-1)
+    attr = np.zeros((total, AGENT_ATTR_DIM))
+    attr[:, 0] = np.concatenate([seg.length for seg in segs])
+    attr[:, 1] = np.concatenate([seg.width for seg in segs])
+    attr[rows, [2 + AGENT_TYPES.index(t) for seg in segs for t in seg.agent_types]] = 1.0
+    out = []
+    for (a, b), origin in zip(zip(bounds[:-1], bounds[1:], strict=True), origins, strict=True):
+        arrays = {
+            "agent_hist": hist[a:b],
+            "agent_hist_mask": valid[a:b].copy(),
+            "agent_pose": scene_pose[a:b],
+            "agent_attr": attr[a:b],
+            "agent_mask": present[a:b].copy(),
+        }
+        out.append((arrays, pose[a:b], present[a:b], origin))
+    return out
+
+
+def _flatten_validated(polylines: Sequence[Polyline]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """`_flatten` of a validated segment's polylines (points already (P, 2) float64 arrays, so
+    none is converted on its own)."""
+    if not polylines:
+        return np.zeros((0, 2)), np.zeros(1, dtype=np.int64), []
+    pts = [pl.points for pl in polylines]
+    off = np.zeros(len(pts) + 1, dtype=np.int64)
+    off[1:] = np.cumsum([len(p) for p in pts])
+    flat, off = drop_repeated_points(np.concatenate(pts, axis=0).astype(np.float64, copy=False), off)
+    return flat, off, [pl.type for pl in polylines]
+
+
+def _cumsum_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """np.cumsum over each consecutive group of `values` (group g has sizes[g] entries), restarted
+    per group and bit for bit the cumsum of the group alone (a padded grid's row cumsum adds in
+    order, like a 1-d cumsum; very uneven groups are summed one by one instead)."""
+    z = len(values)
+    if z == 0:
+        return np.zeros(0)
+    if len(sizes) == 1:  # one segment (the service's batches of one)
+        return np.cumsum(values)
+    first = np.cumsum(sizes) - sizes
+    width = int(sizes.max())
+    if len(sizes) * width > 8 * z + 4096:
+        return np.concatenate([np.cumsum(values[a:a + k]) for a, k in zip(first, sizes, strict=True)])
+    group = np.repeat(np.arange(len(sizes)), sizes)
+    col = np.arange(z) - first[group]
+    grid = np.zeros((len(sizes), width))
+    grid[group, col] = values
+    return np.cumsum(grid, axis=1)[group, col]
+
+
+def _segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray, n_seg: int) -> np.ndarray:
+    """`local_arc_length` of each segment's own (points, offsets) over many segments' polylines at
+    once (`seg_of`: the segment of each polyline, non-decreasing), bit for bit: the flat cumsum
+    that `local_arc_length` runs over one segment restarts at every segment here."""
+    z = len(points)
+    if z == 0:
+        return np.zeros(0)
+    counts = np.diff(offsets)
+    d = np.zeros(z)
+    d[1:] = np.hypot(points[1:, 0] - points[:-1, 0], points[1:, 1] - points[:-1, 1])
+    starts = offsets[:-1][counts > 0]
+    d[starts] = 0.0
+    c = np.cumsum(d) if n_seg == 1 else _cumsum_per_group(
+        d, np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64))
+    return c - np.repeat(c[starts], counts[counts > 0])
+
+
+def _segment_keys(offsets: np.ndarray, arc: np.ndarray, totals: np.ndarray, seg_of: np.ndarray,
+                  n_seg: int) -> tuple[np.ndarray, np.ndarray]:
+    """`polylines._global_keys` of each segment's own polylines, for many segments at once: per
+    point its segment-local key, per polyline its segment-local base (bit for bit)."""
+    if len(totals) == 0:
+        return np.zeros(len(arc)), np.zeros(0)
+    if n_seg == 1:
+        base = np.concatenate([[0.0], np.cumsum(totals + 1.0)[:-1]])
+        return arc + np.repeat(base, np.diff(offsets)), base
+    inclusive = _cumsum_per_group(totals + 1.0, np.bincount(seg_of, minlength=n_seg).astype(np.int64))
+    base = np.zeros(len(totals))
+    follows = np.zeros(len(totals), dtype=bool)
+    follows[1:] = seg_of[1:] == seg_of[:-1]  # not the first polyline of its segment: base = previous sum
+    base[follows] = inclusive[:-1][follows[1:]]
+    return arc + np.repeat(base, np.diff(offsets)), base
+
+
+def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
+                agent_xy_of: Sequence[np.ndarray], cfg: FeatureConfig) -> list[dict[str, np.ndarray]]:
+    """Map inputs of many segments, the same arrays `_prepare` + the polyline poses give for each
+    segment alone: flattening, clipping, splitting, interval extraction and the polyline-frame
+    transform run once over all segments' polylines (each polyline against its own segment's
+    disk); only the per-segment arc-length interpolation (resampling, mid poses) loops."""
+    n_seg = len(polylines_of)
+    seg_of_input = np.repeat(np.arange(n_seg), [len(p) for p in polylines_of])
+    pts, off, types = _flatten_validated([pl for polys in polylines_of for pl in polys])
+    centres = origins[0] if n_seg == 1 else origins[seg_of_input]  # one disk, or one per polyline
+    pts, off, parent = clip_to_disk(pts, off, centres, cfg.map_radius_m)
+    seg_of = seg_of_input[parent]  # segment of every clipped piece (non-decreasing)
+    arc = _segment_arc(pts, off, seg_of, n_seg)
     totals = polyline_lengths(pts, off, arc)
-    idx_m = np.arange(m)
-    pose_m = pose_at_middle(pts, off, idx_m, np.zeros(m), totals, arc)
-    map_points = to_local(res, pose_m)
-    map_pose = np.concatenate([pose_m[:, :2] - origin, pose_m[:, 2:]], axis=-1)
-    map_attr = np.zeros((m, MAP_ATTR_DIM))
-    map_attr[idx_m, [POLYLINE_TYPES.index(t) for t in kept_types]] = 1.0
-    arrays = {
-        "agent_hist": hist,
-        "agent_hist_mask": seg.valid.copy(),
-        "agent_pose": scene_pose,
-        "agent_attr": attr,
-        "agent_mask": present.copy(),
-        "map_points": map_points,
-        "map_pose": map_pose,
-        "map_attr": map_attr,
-        "map_mask": np.ones(m, dtype=bool),
-    }
-    frame = SceneFrame(
-        segment_id=seg.id,
-        origin=origin,
-        agent_pose=pose,
-        agent_ids=list(seg.agent_ids),
-        agent_valid=present.copy(),
-        num_agents=n,
-        num_polylines=m,
-        padded_agents=0,
-        padded_polylines=0,
-        segment=seg,
-    )
-    return arrays, frame
+    piece, lo, hi = split_intervals(totals, cfg.polyline_max_length_m)
+    q_bounds = np.searchsorted(seg_of, np.arange(n_seg + 1))  # clipped polylines of each segment
+    k_bounds = np.searchsorted(piece, q_bounds)  # their intervals
+    key, base = _segment_keys(off, arc, totals, seg_of, n_seg)
+    steps = np.linspace(0.0, 1.0, cfg.polyline_points)[None, :]
+    q_all = base[piece, None] + lo[:, None] + (hi - lo)[:, None] * steps  # as `resample_intervals`
+    kept, res_of = [], []
+    for s in range(n_seg):
+        q0, q1, k0, k1 = q_bounds[s], q_bounds[s + 1], k_bounds[s], k_bounds[s + 1]
+        p0, p1 = off[q0], off[q1]
+        keep = np.arange(k0, k1)
+        if k1 == k0:
+            kept.append(keep)
+            continue
+        # `resample_intervals` on the segment's own polylines (np.interp over its keys alone)
+        q, ks = q_all[k0:k1], key[p0:p1]
+        res = np.stack([np.interp(q, ks, pts[p0:p1, 0]), np.interp(q, ks, pts[p0:p1, 1])], axis=-1)
+        if k1 - k0 > cfg.max_polylines:  # as `_prepare`: the nearest to the agents (or the origin)
+            agent_xy, origin = agent_xy_of[s], origins[s]
+            if len(agent_xy):
+                d = np.hypot(res[:, :, None, 0] - agent_xy[:, 0], res[:, :, None, 1] - agent_xy[:, 1]).min(
+                    axis=(1, 2)
+                )
+            else:
+                d = np.hypot(res[..., 0] - origin[0], res[..., 1] - origin[1]).min(axis=1)
+            sel = np.sort(np.argsort(d, kind="stable")[: cfg.max_polylines])
+            keep, res = keep[sel], res[sel]
+        kept.append(keep)
+        res_of.append(res)
+    keep = np.concatenate(kept)
+    res_all = np.concatenate(res_of) if res_of else np.zeros((0, cfg.polyline_points, 2))
+    kept_pts, kept_off = interval_points_flat(pts, off, piece[keep], lo[keep], hi[keep])
+    kept_seg = seg_of[piece[keep]]
+    kept_types = [types[t] for t in parent[piece[keep]].tolist()]
+    pts2, off2 = drop_repeated_points(kept_pts, kept_off)  # as _flatten would on the kept pieces
+    arc2 = _segment_arc(pts2, off2, kept_seg, n_seg)
+    totals2 = polyline_lengths(pts2, off2, arc2)
+    m_bounds = np.searchsorted(kept_seg, np.arange(n_seg + 1))
+    # `pose_at_middle` of every kept piece over its whole length, on its segment's own keys
+    key2, base2 = _segment_keys(off2, arc2, totals2, kept_seg, n_seg)
+    q_mid = base2 + 0.5 * (np.zeros(len(totals2)) + totals2)
+    x_mid, y_mid = np.zeros(len(q_mid)), np.zeros(len(q_mid))
+    i_mid = np.zeros(len(q_mid), dtype=np.int64)
+    for s in range(n_seg):
+        m0, m1 = m_bounds[s], m_bounds[s + 1]
+        if m1 == m0:
+            continue
+        p0, p1 = off2[m0], off2[m1]
+        ks, q = key2[p0:p1], q_mid[m0:m1]
+        x_mid[m0:m1], y_mid[m0:m1] = np.interp(q, ks, pts2[p0:p1, 0]), np.interp(q, ks, pts2[p0:p1, 1])
+        i_mid[m0:m1] = np.searchsorted(ks, q, side="right") - 1 + p0
+    first, last = off2[:-1], off2[1:] - 1
+    i_mid = np.clip(i_mid, first, np.maximum(first, last - 1))
+    j_mid = np.minimum(i_mid + 1, last)
+    direction = np.where(j_mid > i_mid,
+                         np.arctan2(pts2[j_mid, 1] - pts2[i_mid, 1], pts2[j_mid, 0] - pts2[i_mid, 0]), 0.0)
+    pose_m = np.stack([x_mid, y_mid, direction], axis=-1)
+    map_points = to_local(res_all, pose_m)
+    map_pose = np.concatenate([pose_m[:, :2] - origins[kept_seg], pose_m[:, 2:]], axis=-1)
+    map_attr = np.zeros((len(kept_types), MAP_ATTR_DIM))
+    map_attr[np.arange(len(kept_types)), [POLYLINE_TYPES.index(t) for t in kept_types]] = 1.0
+    return [
+        {
+            "map_points": map_points[m0:m1],
+            "map_pose": map_pose[m0:m1],
+            "map_attr": map_attr[m0:m1],
+            "map_mask": np.ones(m1 - m0, dtype=bool),
+        }
+        for m0, m1 in zip(m_bounds[:-1], m_bounds[1:], strict=True)
+    ]
+
+
+def _segments_arrays(segs: Sequence[Segment], cfg: FeatureConfig) -> list[tuple[dict[str, np.ndarray],
+                                                                                SceneFrame]]:
+    """Network input arrays (unpadded) and SceneFrame of every (validated) segment."""
+    agent_parts = _agent_arrays(segs)
+    origins = [origin for _a, _p, _v, origin in agent_parts]
+    agent_xy_of = [pose[present, :2] if present.any() else pose[:, :2]
+                   for _a, pose, present, _o in agent_parts]
+    maps = _map_arrays([seg.polylines for seg in segs], np.array(origins).reshape(-1, 2), agent_xy_of, cfg)
+    out = []
+    for seg, (arrays, pose, present, origin), map_part in zip(segs, agent_parts, maps, strict=True):
+        arrays.update(map_part)
+        frame = SceneFrame(
+            segment_id=seg.id,
+            origin=origin,
+            agent_pose=pose,
+            agent_ids=list(seg.agent_ids),
+            agent_valid=present.copy(),
+            num_agents=seg.num_agents,
+            num_polylines=len(map_part["map_mask"]),
+            padded_agents=0,
+            padded_polylines=0,
+            segment=seg,
+        )
+        out.append((arrays, frame))
+    return out
 
 
 def build_features(
@@ -543,12 +719,9 @@ def build_features(
     """
     if len(segments) == 0:
         raise ValueError("build_features: no segments")
-    per, frames = [], []
-    for seg in segments:
-        checked = seg if isinstance(seg, ValidatedSegment) else validate_segment(seg, cfg)
-        a, f = _segment_arrays(checked, cfg)
-        per.append(a)
-        frames.append(f)
+    checked = [seg if isinstance(seg, ValidatedSegment) else validate_segment(seg, cfg) for seg in segments]
+    built = _segments_arrays(checked, cfg)
+    per, frames = [a for a, _ in built], [f for _, f in built]
     need_n = max(1, max(f.num_agents for f in frames))
     need_m = max(1, max(f.num_polylines for f in frames))
     n = need_n if n_agents is None else int(n_agents)
@@ -705,15 +878,21 @@ def decode_outputs(
         if head.shape != (b, n_pad):
             raise ValueError(f"decode_outputs: conflict_logit shape {head.shape}, expected {(b, n_pad)}")
     k = k_all if top_k is None else max(1, min(int(top_k), k_all))
-    every = [to_global(traj[i, :fr.num_agents], fr.agent_pose[:, None, :]) if fr.num_agents
-             else np.zeros((0, k_all, traj.shape[3], 2)) for i, fr in enumerate(frames)]  # (n, K, F, 2)
+    # element-wise over the whole batch (padding rows get the identity pose), then sliced per segment
+    poses = np.zeros((b, n_pad, 3))
+    for i, fr in enumerate(frames):
+        poses[i, :fr.num_agents] = fr.agent_pose[:n_pad]
+    glob_all = to_global(traj, poses[:, :, None, :])  # (B, N, K, F, 2) in the input frame
+    every = [glob_all[i, :fr.num_agents] for i, fr in enumerate(frames)]  # (n, K, F, 2)
+    risk_all = target_to_risk(risk, cfg)  # (B, N, K, F) label units
+    orders = np.argsort(-probs, axis=1, kind="stable")[:, :k]
     ssms = _future_measures(frames, every, probs, cfg)
     last_ttc = _last_frame_ttc(frames)
     results = []
     for i, fr in enumerate(frames):
-        order = np.argsort(-probs[i], kind="stable")[:k]
+        order = orders[i]
         n = fr.num_agents
-        risk_units = target_to_risk(risk[i, :n], cfg)  # (n, K, F)
+        risk_units = risk_all[i, :n]  # (n, K, F)
         weighted = np.einsum("k,nkf->nf", probs[i], risk_units)
         glob = every[i][:, order]
         real = fr.agent_valid

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from risk_labels.geometry import box_overlap, ttc_boxes
+from risk_labels.geometry import _contact_interval_cs, box_overlap
 from risk_labels.types import FRAME_DT_S
 
 
@@ -158,6 +158,43 @@ def vehicle_pairs(tracks: WindowTracks, cfg: ConflictConfig) -> tuple[np.ndarray
     return idx[i], idx[j]
 
 
+_CULL_MIN_ENTRIES = 16384  # (pair, frame) entries from which `pair_frame_ttc` culls pairs first
+
+
+def _boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon: float) -> np.ndarray:
+    """(P,) False for pairs whose centres can never come within the two circumradii at any
+    future frame within the horizon: a conservative cull of `pair_frame_ttc`'s per-frame test.
+
+    At frame f agent a's centre moves along x[a, f] + vx[a, f] t, t in [0, horizon], inside the
+    box spanned by its positions at t = 0 and t = horizon, so over all its observed frames it
+    stays inside one axis-aligned box. Two centres at the same t lie in their own boxes, so their
+    distance is at least the gap between the boxes; a pair whose gap exceeds the reach sum (with
+    a margin far above rounding) fails the per-frame test at every frame. NaN keeps the pair.
+    """
+    if i.size == 0 or x.shape[1] == 0:
+        return np.zeros(i.shape, dtype=bool)
+    ex, ey = x + vx * horizon, y + vy * horizon
+    with np.errstate(invalid="ignore"):
+        if valid.all():  # predicted futures: every frame observed
+            seen = np.ones(x.shape[0], dtype=bool)
+            lox, hix = np.minimum(x.min(axis=1), ex.min(axis=1)), np.maximum(x.max(axis=1), ex.max(axis=1))
+            loy, hiy = np.minimum(y.min(axis=1), ey.min(axis=1)), np.maximum(y.max(axis=1), ey.max(axis=1))
+        else:
+            seen = valid.any(axis=1)
+            lox = np.where(valid, np.minimum(x, ex), np.inf).min(axis=1)
+            hix = np.where(valid, np.maximum(x, ex), -np.inf).max(axis=1)
+            loy = np.where(valid, np.minimum(y, ey), np.inf).min(axis=1)
+            hiy = np.where(valid, np.maximum(y, ey), -np.inf).max(axis=1)
+        scale = np.where(seen, np.maximum(np.maximum(np.abs(lox), np.abs(hix)),
+                                          np.maximum(np.abs(loy), np.abs(hiy))), 0.0)
+        margin = 1e-6 * (1.0 + np.maximum(scale[i], scale[j]))  # m, >> rounding of the test's arithmetic
+        gx = np.maximum(np.maximum(lox[j] - hix[i], lox[i] - hix[j]) - margin, 0.0)
+        gy = np.maximum(np.maximum(loy[j] - hiy[i], loy[i] - hiy[j]) - margin, 0.0)
+        r = reach[i] + reach[j]
+        far = gx * gx + gy * gy > r * r * (1.0 + 1e-9) + 1e-9
+    return ~far & seen[i] & seen[j]
+
+
 def pair_frame_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: ConflictConfig) -> np.ndarray:
     """(P, F) TTC of each pair at each future frame (s), inf where not computed: a frame where either
     is unobserved, a parallel sideswipe, or a pair that cannot meet within the horizon.
@@ -174,25 +211,62 @@ def pair_frame_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: Conf
     psi, valid = np.asarray(tracks.psi)[:, sl], np.asarray(tracks.valid)[:, sl]
     length, width = np.asarray(tracks.length), np.asarray(tracks.width)
     reach = np.hypot(length, width) / 2
-    ok = valid[i] & valid[j]
-    dx, dy = x[j] - x[i], y[j] - y[i]
-    dvx, dvy = vx[j] - vx[i], vy[j] - vy[i]
-    dv2 = dvx * dvx + dvy * dvy
-    t_near = np.clip(-(dx * dvx + dy * dvy) / np.maximum(dv2, 1e-12), 0.0, cfg.ttc_horizon_s)
-    cx, cy = dx + dvx * t_near, dy + dvy * t_near
-    r = (reach[i] + reach[j])[:, None]
-    ok &= cx * cx + cy * cy <= r * r * (1.0 + 1e-9) + 1e-9
-    ttc = np.full(ok.shape, np.inf)
+    i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
+    horizon = cfg.ttc_horizon_s
+    ttc = np.full((i.size, x.shape[1]), np.inf)
+    if i.size * x.shape[1] >= _CULL_MIN_ENTRIES:
+        rows = np.flatnonzero(_boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon))
+    else:  # a few pairs (a batch of one): the cull's own calls would cost more than they save
+        rows = np.arange(i.size)
+    if rows.size == 0:
+        return ttc
+    ii, jj = i[rows], j[rows]
+    ok = valid[ii] & valid[jj]
+    state = np.stack([x, y, vx, vy], axis=1)  # (N, 4, F): one gather per side instead of four
+    rel = state[jj]
+    rel -= state[ii]  # (dx, dy, dvx, dvy) of j relative to i
+    dx, dy, dvx, dvy = rel[:, 0], rel[:, 1], rel[:, 2], rel[:, 3]
+    # closest approach within the horizon, t = clip(-(d . dv) / max(|dv|^2, 1e-12), 0, horizon), and
+    # |d + dv t|^2, computed in place (the same operations in the same order as written out)
+    t_near = dx * dvx
+    t_near += dy * dvy
+    np.negative(t_near, out=t_near)
+    dv2 = dvx * dvx
+    dv2 += dvy * dvy
+    np.maximum(dv2, 1e-12, out=dv2)
+    t_near /= dv2
+    np.clip(t_near, 0.0, horizon, out=t_near)
+    cx = dvx * t_near
+    cx += dx
+    cy = dvy * t_near
+    cy += dy
+    cx *= cx
+    cy *= cy
+    cx += cy
+    r = (reach[ii] + reach[jj])[:, None]
+    ok &= cx <= r * r * (1.0 + 1e-9) + 1e-9
     p, f = np.nonzero(ok)
-    if p.size:
-        a, b = i[p], j[p]
-        side = parallel_sideswipe(x[a, f], y[a, f], psi[a, f], width[a], x[b, f], y[b, f], psi[b, f],
-                                  width[b], cfg.parallel_heading_deg)
-        p, f, a, b = p[~side], f[~side], a[~side], b[~side]
-        ttc[p, f] = ttc_boxes(x[a, f], y[a, f], psi[a, f], length[a], width[a], vx[a, f], vy[a, f],
-                              x[b, f], y[b, f], psi[b, f], length[b], width[b], vx[b, f], vy[b, f],
-                              horizon=cfg.ttc_horizon_s)
-    return np.where(ttc <= cfg.ttc_horizon_s, ttc, np.inf)
+    if p.size == 0:
+        return ttc
+    d = rel[p, :, f]  # (n, 4) offsets and relative velocities at the surviving (pair, frame)s
+    a, b = ii[p], jj[p]
+    psi_a, psi_b = psi[a, f], psi[b, f]
+    ca, sa, cb, sb = np.cos(psi_a), np.sin(psi_a), np.cos(psi_b), np.sin(psi_b)
+    # parallel sideswipes (`parallel_sideswipe`, on the offsets and the cos/sin computed once)
+    dpsi = np.abs(_wrap(psi_a - psi_b))
+    mean = np.arctan2(sa + sb, ca + cb)
+    lateral = np.abs(-d[:, 0] * np.sin(mean) + d[:, 1] * np.cos(mean))
+    side = (dpsi <= math.radians(cfg.parallel_heading_deg) + 1e-12) & (lateral >= (width[a] + width[b]) / 2)
+    keep = ~side
+    p, f, a, b, d = rows[p[keep]], f[keep], a[keep], b[keep], d[keep]
+    # exact box TTC (`ttc_boxes` on the offsets and the cos/sin computed once)
+    enter, leave = _contact_interval_cs(d[:, 0], d[:, 1], d[:, 2], d[:, 3], ca[keep], sa[keep],
+                                        0.5 * length[a], 0.5 * width[a], cb[keep], sb[keep],
+                                        0.5 * length[b], 0.5 * width[b])
+    first = np.maximum(enter, 0.0)
+    hit = (first <= leave) & (first <= horizon)
+    ttc[p, f] = np.where(hit, first, np.inf)
+    return ttc
 
 
 def pair_min_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: ConflictConfig) -> np.ndarray:

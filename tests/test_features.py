@@ -530,3 +530,249 @@ def test_feature_and_map_modules_never_import_torch():
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# --- the batch-wide map features == the per-segment implementation they replaced (bit for bit) ---
+
+
+def _assert_same_segment_arrays(segs, cfg=CFG):
+    from fast_path_reference import segment_arrays_reference
+
+    from model.features import _segments_arrays
+
+    checked = [validate_segment(s, cfg) for s in segs]
+    got = _segments_arrays(checked, cfg)
+    for seg, (arrays, frame) in zip(checked, got, strict=True):
+        ref_arrays, ref_frame = segment_arrays_reference(seg, cfg)
+        assert arrays.keys() == ref_arrays.keys()
+        for name, want in ref_arrays.items():
+            assert arrays[name].dtype == want.dtype and arrays[name].shape == want.shape, name
+            assert np.array_equal(arrays[name], want), name
+        for field in ("segment_id", "agent_ids", "num_agents", "num_polylines"):
+            assert getattr(frame, field) == getattr(ref_frame, field), field
+        assert np.array_equal(frame.origin, ref_frame.origin)
+        assert np.array_equal(frame.agent_pose, ref_frame.agent_pose)
+        assert np.array_equal(frame.agent_valid, ref_frame.agent_valid)
+    fast, _ = build_features(checked, cfg)
+    want = build_features(checked[:1], cfg, n_agents=fast["agent_mask"].shape[1],
+                          n_polylines=fast["map_mask"].shape[1])[0]
+    for name in FEATURE_NAMES:  # row 0 of the batch is the segment built alone
+        assert np.array_equal(fast[name][:1], want[name]), name
+
+
+def _mixed_segments(rng, count):
+    segs = []
+    for k in range(count):
+        offset = tuple(rng.uniform(-5e4, 5e4, 2))
+        seg = make_segment(rng, n=int(rng.integers(1, 9)), n_poly=int(rng.integers(0, 90)), sid=f"s{k}",
+                           offset=offset)
+        for pl in seg.polylines:  # long polylines (split), far ones (dropped), repeated points
+            if rng.random() < 0.2:
+                pl.points = pl.points[0] + np.cumsum(rng.normal(0, 25, (int(rng.integers(2, 15)), 2)), axis=0)
+            if rng.random() < 0.1:
+                pl.points = pl.points + rng.normal(0, 200, 2)
+            if rng.random() < 0.1 and len(pl.points) > 2:
+                pl.points[2] = pl.points[1]
+        segs.append(seg)
+    return segs
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_batched_map_features_equal_the_per_segment_reference_on_random_segments(seed):
+    rng = np.random.default_rng(500 + seed)
+    segs = _mixed_segments(rng, 10)
+    _assert_same_segment_arrays(segs)
+    # a tight budget forces the selection of the nearest pieces
+    _assert_same_segment_arrays(segs, dataclasses.replace(CFG, max_polylines=7, polyline_max_length_m=8.0))
+
+
+def test_batched_map_features_with_empty_maps_and_no_agents():
+    rng = np.random.default_rng(9)
+    segs = _mixed_segments(rng, 3)
+    segs[1].polylines = []
+    empty = make_segment(rng, n=1, n_poly=0, sid="empty")
+    far = make_segment(rng, n=2, n_poly=4, sid="far")
+    for pl in far.polylines:
+        pl.points = pl.points + 1e3  # nothing within the disk
+    h = CFG.history
+    nobody = Segment(id="nobody", dt=0.1, agent_ids=[], agent_types=[], length=np.zeros(0), width=np.zeros(0),
+                     x=np.zeros((0, h)), y=np.zeros((0, h)), vx=np.zeros((0, h)), vy=np.zeros((0, h)),
+                     heading=np.zeros((0, h)), valid=np.zeros((0, h), bool), polylines=segs[0].polylines)
+    _assert_same_segment_arrays([empty] + segs + [far, nobody])
+    _assert_same_segment_arrays([empty])
+    _assert_same_segment_arrays([nobody])
+
+
+def test_batched_map_features_equal_the_reference_on_real_windows(data_root):
+    from fast_path_reference import recording_windows
+
+    path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
+    windows = recording_windows(str(path))
+    segs = [w.segment for w in windows[:64]]
+    assert sum(len(s.polylines) for s in segs) > 1000
+    for lo in range(0, len(segs), 32):
+        _assert_same_segment_arrays(segs[lo:lo + 32])
+    for seg in segs[::16]:  # batches of one (the service) take the single-segment shortcuts
+        _assert_same_segment_arrays([seg])
+
+
+def test_batched_map_features_equal_the_reference_with_a_whole_real_map(data_root):
+    """Service-style segments carrying the scenario's whole map: clipping and selection matter."""
+    from fast_path_reference import recording_windows
+
+    from model.maps import load_map
+
+    path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
+    whole = load_map(data_root / "maps" / "DR_USA_Roundabout_EP.osm")
+    polys = [Polyline(pl.type, pl.points) for pl in whole.polylines]
+    segs = [dataclasses.replace(w.segment, polylines=polys) for w in recording_windows(str(path))[:40:4]]
+    assert len(polys) > CFG.max_polylines
+    _assert_same_segment_arrays(segs)
+
+
+# --- validate_segment's one-pass history checks and polyline fast path == the reference ---
+
+
+def _validated_equal(got, want):
+    assert type(got) is type(want)
+    for field in dataclasses.fields(want):
+        g, w = getattr(got, field.name), getattr(want, field.name)
+        if field.name == "polylines":
+            assert len(g) == len(w)
+            for pg, pw in zip(g, w, strict=True):
+                assert pg.type == pw.type and pg.points.dtype == pw.points.dtype
+                assert np.array_equal(pg.points, pw.points)
+        elif isinstance(w, np.ndarray):
+            assert g.dtype == w.dtype and g.shape == w.shape and np.array_equal(g, w), field.name
+        else:
+            assert g == w, field.name
+
+
+def _same_validation(seg, cfg=CFG):
+    from fast_path_reference import validate_segment_reference
+
+    try:
+        want = validate_segment_reference(seg, cfg)
+    except SegmentError as exc:
+        with pytest.raises(SegmentError) as got:
+            validate_segment(seg, cfg)
+        assert str(got.value) == str(exc) and (got.value.field, got.value.reason) == (exc.field, exc.reason)
+        return str(exc)
+    _validated_equal(validate_segment(seg, cfg), want)
+    return None
+
+
+def _broken(rng, how):
+    seg = make_segment(rng, n=5, n_poly=6)
+    if how == "nan_x":
+        seg.x[2, 5] = np.nan
+    elif how == "nan_x_and_inf_vy":  # the first array's error wins
+        seg.x[3, 7], seg.vy[0, 1] = np.nan, np.inf
+    elif how == "nan_in_unobserved_frame":  # ignored: frame 0 of agent 1 is not valid
+        seg.heading[1, 0] = np.nan
+    elif how == "huge_y":
+        seg.y[4, 9] = 2e6
+    elif how == "huge_vx":  # only x, y have a range
+        seg.vx[4, 9] = 2e6
+    elif how == "nan_x_then_bad_vy_shape":  # an earlier array's bad value comes before a later shape error
+        seg.x[0, 9], seg.vy = np.nan, seg.vy[:, :3]
+    elif how == "bad_vy_shape":
+        seg.vy = seg.vy[:, :3]
+    elif how == "nan_y_then_text_heading":
+        seg.y[1, 9], seg.heading = np.nan, [["a"] * 10] * 5
+    elif how == "text_heading":
+        seg.heading = [["a"] * 10] * 5
+    elif how == "short_history":
+        for name in ("x", "y", "vx", "vy", "heading", "valid"):
+            setattr(seg, name, getattr(seg, name)[:, 4:])
+    elif how == "polyline_lists":
+        seg.polylines[1].points = seg.polylines[1].points.tolist()
+    elif how == "polyline_float32":
+        seg.polylines[2].points = seg.polylines[2].points.astype(np.float32)
+    elif how == "polyline_big_endian":
+        seg.polylines[2].points = seg.polylines[2].points.astype(">f8")
+    elif how == "polyline_unknown_type":
+        seg.polylines[3].type = "river"
+    elif how == "polyline_unhashable_type":
+        seg.polylines[3].type = ["lane_solid"]
+    elif how == "polyline_nan_then_bad_type":  # the coordinates of earlier polylines are checked first
+        seg.polylines[1].points[0, 0] = np.nan
+        seg.polylines[4].type = "river"
+    elif how == "polyline_one_point":
+        seg.polylines[0].points = seg.polylines[0].points[:1]
+    elif how == "polyline_3d":
+        seg.polylines[5].points = np.ones((4, 3))
+    elif how == "polyline_huge":
+        seg.polylines[5].points[1, 1] = 5e6
+    return seg
+
+
+@pytest.mark.parametrize("how", [
+    "nan_x", "nan_x_and_inf_vy", "nan_in_unobserved_frame", "huge_y", "huge_vx", "nan_x_then_bad_vy_shape",
+    "bad_vy_shape", "nan_y_then_text_heading", "text_heading", "short_history", "polyline_lists",
+    "polyline_float32", "polyline_big_endian", "polyline_unknown_type", "polyline_unhashable_type",
+    "polyline_nan_then_bad_type", "polyline_one_point", "polyline_3d", "polyline_huge",
+])
+def test_validate_segment_equals_the_reference_on_broken_segments(how):
+    message = _same_validation(_broken(np.random.default_rng(31), how))
+    accepted = {"nan_in_unobserved_frame", "huge_vx", "short_history", "polyline_lists", "polyline_float32",
+                "polyline_big_endian"}
+    assert (message is None) == (how in accepted), message
+
+
+def test_validate_segment_equals_the_reference_on_valid_and_real_segments(data_root):
+    from fast_path_reference import recording_windows
+
+    rng = np.random.default_rng(32)
+    for _ in range(20):
+        seg = make_segment(rng, n=int(rng.integers(1, 12)), n_poly=int(rng.integers(0, 70)))
+        assert _same_validation(seg) is None
+    path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
+    for w in recording_windows(str(path))[:40]:
+        assert _same_validation(w.segment) is None
+
+
+def test_batch_wide_decode_transforms_equal_the_per_segment_ones(data_root):
+    """Trajectories, risks and mode order that decode_outputs now computes for the whole batch at
+    once equal the per-segment expressions it used before, bit for bit."""
+    from fast_path_reference import recording_windows
+
+    from model.features import softmax
+
+    path = data_root / "recorded_trackfiles" / "DR_USA_Roundabout_EP" / "vehicle_tracks_000.csv.gz"
+    segs = [w.segment for w in recording_windows(str(path))[:24]]
+    feats, frames = build_features(segs, CFG)
+    rng = np.random.default_rng(5)
+    b, n_pad = feats["agent_mask"].shape
+    k_modes = 6
+    traj = rng.normal(0, 10, (b, n_pad, k_modes, CFG.future, 2)).astype(np.float32)
+    risk = rng.normal(0, 1, (b, n_pad, k_modes, CFG.future)).astype(np.float32)
+    logits = rng.normal(0, 2, (b, k_modes)).astype(np.float32)
+    logits[3] = logits[3, 0]  # ties: the stable order
+    results = decode_outputs(frames, traj, risk, logits, top_k=3, cfg=CFG)
+    probs = softmax(logits, axis=-1)
+    for i, (fr, res) in enumerate(zip(frames, results, strict=True)):
+        order = np.argsort(-probs[i], kind="stable")[:3]
+        assert np.array_equal(res["modes"], order)
+        n = fr.num_agents
+        glob = to_global(np.asarray(traj[i, :n], np.float64), fr.agent_pose[:, None, :])[:, order]
+        weighted = np.einsum("k,nkf->nf", probs[i], target_to_risk(np.asarray(risk[i, :n], np.float64), CFG))
+        for a, agent in enumerate(res["agents"]):
+            assert np.array_equal(agent["trajectories"], glob[a])
+            assert np.array_equal(agent["risk"], weighted[a])
+
+
+def test_flat_clip_with_one_centre_per_polyline_equals_clipping_each_alone():
+    rng = np.random.default_rng(12)
+    polys = random_polylines(rng, q=60)
+    pts, off = flat(polys)
+    centres = np.array([p[0] for p in polys]) + rng.normal(0, 20, (len(polys), 2))  # in, out, crossing
+    got_pts, got_off, got_parent = P.clip_to_disk(pts, off, centres, 30.0)
+    pieces, parents = [], []
+    for q in range(len(polys)):
+        p, o, par = P.clip_to_disk(pts[off[q]:off[q + 1]], off[q:q + 2] - off[q], centres[q], 30.0)
+        pieces += [p[o[k]:o[k + 1]] for k in range(len(par))]
+        parents += [q] * len(par)
+    assert got_parent.tolist() == parents and len(set(parents)) >= 20
+    for k, piece in enumerate(pieces):
+        assert np.array_equal(got_pts[got_off[k]:got_off[k + 1]], piece)
