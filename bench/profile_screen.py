@@ -5,7 +5,8 @@ the baselines, per window, in one process and one thread (what one `screen` work
     python bench/profile_screen.py --shard .cache/windows/X.npz --model M.onnx --windows 256
 
 Prints the mean CPU milliseconds per window of each stage (process CPU time; best of
-`--repeats` passes over the same windows, so less disturbed by other load than one pass).
+`--repeats` passes over the same windows, so less disturbed by other load than one pass). The
+windows are batched as `screen` batches them (shape order), or in file order with --file-order.
 """
 
 from __future__ import annotations
@@ -27,14 +28,18 @@ def main() -> None:
     ap.add_argument("--windows", type=int, default=256)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--file-order", action="store_true",
+                    help="batch the windows in file order instead of screen's shape order")
     args = ap.parse_args()
 
     from model.features import build_features, decode_outputs
     from training.cache import load_shard
-    from training.screen import OnnxScreener, ScreenConfig, baseline_scores
+    from training.screen import OnnxScreener, ScreenConfig, baseline_scores, in_batch_order
 
     shard = args.shard or sorted(args.cache_dir.glob("*.npz"))[0]
     windows = list(load_shard(shard))[: args.windows]
+    if not args.file_order:
+        windows = in_batch_order(windows)  # as `screen` batches a shard
     cfg = ScreenConfig(batch_size=args.batch_size, threads=1)
     model = OnnxScreener(args.model, cfg)
     batches = [windows[i:i + args.batch_size] for i in range(0, len(windows), args.batch_size)]
