@@ -29,6 +29,10 @@ Data flow (d = hidden, per scene):
    trajectory head sees Q_traj_t alone (input width d instead of 2d). With `cv_anchor` the head's
    output is a residual added to the constant-velocity extrapolation of the last observed
    velocity (an untrained model starts at the CV baseline; short CPU runs need that prior).
+   Computed without most per-(agent, mode, step) tensors, same parameters and numbers: the traj
+   head's first Linear [W_q | W_c] is applied as W_q q_tok per agent-mode + W_q e_t + b per step
+   (no concat), W_c is folded into the cross-attention's out-projection, and the attention query
+   is never built per step (`RiskCrossAttention`): about a third less decoder work.
 7. Joint mode head: MLP over the mode tokens, mean over real agents -> one logit per mode.
 8. Conflict head (beside the risk head): MLP([agent token; max over modes of its risk token]).
 
@@ -273,8 +277,15 @@ class RiskCrossAttention(nn.Module):
     risk head's hidden features F_risk_s (nonlinear in the risk token and the step, so the
     attention sees real risk content) at every `stride`-th future step s of the *same* agent-mode
     (full, not causal: a risk later in the horizon may shape the path earlier). Risk never attends
-    to trajectory. The query projection is applied to the token and the step embedding separately
-    (linear, so identical to projecting their sum) instead of to all F steps.
+    to trajectory.
+
+    Cost: the [B, N, K, F, *] tensors dominate the decoder, so no per-step query is built. The
+    scores are a . k_s + e_t . k_s with a = W_q q_tok + b_q per agent-mode and e_t = W_q emb_t per
+    step (shared by all agents); the key bias is left out (it adds a constant per score row, which
+    softmax ignores). `forward` returns the head-merged attention output before the
+    out-projection and without the value bias: `fold_out(W)` gives the out-projection composed
+    with a following linear map W (W W_o, and the constant W (W_o b_v + b_o), exact because each
+    head's weights sum to 1), so the decoder applies both as one d x d matmul.
     """
 
     def __init__(self, d: int, heads: int, dropout: float, stride: int) -> None:
@@ -287,14 +298,23 @@ class RiskCrossAttention(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def _heads(self, x: Tensor) -> Tensor:
-        return x.unflatten(-1, (self.h, self.dh)).transpose(-2, -3)  # [B, N, K, h, steps, dh]
+        return x.unflatten(-1, (self.h, self.dh)).transpose(-2, -3)  # [*, h, steps, dh]
 
     def forward(self, q_tok: Tensor, q_emb: Tensor, risk_features: Tensor) -> Tensor:
-        q = self._heads(self.q(q_tok).unsqueeze(-2) + q_emb @ self.q.weight.t())
+        """q_tok [B, N, K, d], q_emb [F, d], risk_features [B, N, K, F, d] -> [B, N, K, F, d]
+        (before the out-projection; dropout on it in training)."""
+        scale = 1.0 / math.sqrt(self.dh)
         keys = risk_features[..., self.stride - 1 :: self.stride, :]  # [B, N, K, F / stride, d]
-        k, v = self._heads(self.k(keys)), self._heads(self.v(keys))
-        w = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(self.dh), dim=-1)
-        return self.drop(self.out((w @ v).transpose(-2, -3).flatten(-2)))  # [B, N, K, F, d]
+        kt = self._heads(keys @ self.k.weight.t()).transpose(-1, -2)  # [B, N, K, h, dh, S]
+        v = self._heads(keys @ self.v.weight.t())  # [B, N, K, h, S, dh]
+        a = self._heads((self.q(q_tok) * scale).unsqueeze(-2))  # [B, N, K, h, 1, dh]
+        e = self._heads(q_emb @ self.q.weight.t() * scale)  # [h, F, dh]
+        w = torch.softmax(e @ kt + a @ kt, dim=-1)  # [B, N, K, h, F, S]
+        return self.drop((w @ v).transpose(-2, -3).flatten(-2))
+
+    def fold_out(self, weight: Tensor) -> tuple[Tensor, Tensor]:
+        """x -> weight @ out(x + b_v) as (matrix, bias) on `forward`'s output."""
+        return weight @ self.out.weight, weight @ (self.out.weight @ self.v.bias + self.out.bias)
 
 
 class RiskHead(nn.Module):
@@ -462,16 +482,27 @@ class RiskPredictor(nn.Module):
         B, N, H = agent_hist.shape[:3]
         q_tok, r_tok = self.to_q_traj(tok), self.to_f_risk(tok)  # [B, N, K, d]
         risk, f_risk = self.risk_head(r_tok, self.future_embed_risk)  # [B, N, K, F], [B, N, K, F, d]
-        q_traj = q_tok.unsqueeze(3) + self.future_embed_traj  # [B, N, K, F, d]
+        # traj head's first Linear on [Q_traj_t; F_c_t] without the concat: W_q (q_tok + e_t) + b
+        # split into a per agent-mode and a per step term, W_c F_c folded into the out-projection
+        lin, d = self.traj_head[0], cfg.hidden
+        w_q = lin.weight[:, :d]
+        step = self.future_embed_traj @ w_q.t() + lin.bias  # [F, d]
+        pre = (q_tok @ w_q.t()).unsqueeze(3)  # [B, N, K, 1, d]
         if self.cross_attn is not None:
-            f_c = self.cross_attn(q_tok, self.future_embed_traj, f_risk)
-            traj = self.traj_head(torch.cat([q_traj, f_c], dim=-1))
+            w_c, b_c = self.cross_attn.fold_out(lin.weight[:, d:])
+            attn = self.cross_attn(q_tok, self.future_embed_traj, f_risk)  # [B, N, K, F, d]
+            pre = attn @ w_c.t() + pre + (step + b_c)
         else:
-            traj = self.traj_head(q_traj)
+            pre = pre + step
+        hidden = self.traj_head[2](self.traj_head[1](pre))
+        out = self.traj_head[3]
         if cfg.cv_anchor:  # last observed velocity (agent frame) times future time, shared by all modes
             v = agent_hist[:, :, H - 1, 2:4]
             tf = torch.arange(1, cfg.future_steps + 1, dtype=v.dtype, device=v.device) * cfg.hist_dt
-            traj = traj + (v.reshape(B, N, 1, 1, 2) * tf.reshape(1, 1, 1, -1, 1))
+            cv = v.reshape(B, N, 1, 1, 2) * tf.reshape(1, 1, 1, -1, 1)  # [B, N, 1, F, 2]
+            traj = hidden @ out.weight.t() + (cv + out.bias)  # the bias joins the small anchor
+        else:
+            traj = out(hidden)
 
         am = agent_mask.to(tok.dtype).unsqueeze(-1)  # [B, N, 1]
         per_agent = self.mode_head(tok).squeeze(-1)  # [B, N, K]

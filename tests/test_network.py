@@ -247,3 +247,61 @@ def test_preset_for_features_derives_every_shape_field_from_the_feature_config()
     assert cfg.use_conflict_head is False and cfg.hidden == preset_config("tiny").hidden
     with pytest.raises(ValueError, match="future_steps come from the FeatureConfig"):
         preset_for_features("tiny", fcfg, future_steps=5)
+
+
+def _old_decode(m: RiskPredictor, tok, x_agent, agent_hist, agent_mask) -> dict[str, torch.Tensor]:
+    """The decoder as first written, from the same module's parameters: per-step queries
+    Q_traj_t = q_tok + e_t, keys and values with their biases, out-projection, then the traj head on
+    the concat [Q_traj_t; F_c_t]. Slow, obviously correct reference for the folded `_decode`."""
+    cfg, ca, rh = m.cfg, m.cross_attn, m.risk_head
+    B, N, H = agent_hist.shape[:3]
+    q_tok, r_tok = m.to_q_traj(tok), m.to_f_risk(tok)
+    f_risk = torch.relu(rh.norm(rh.lin(r_tok.unsqueeze(3) + m.future_embed_risk)))  # [B, N, K, F, d]
+    risk = rh.out(f_risk).squeeze(-1)
+    q_traj = q_tok.unsqueeze(3) + m.future_embed_traj
+    if ca is not None:
+        def heads(x):
+            return x.unflatten(-1, (ca.h, ca.dh)).transpose(-2, -3)
+
+        keys = f_risk[..., ca.stride - 1 :: ca.stride, :]
+        q, k, v = heads(ca.q(q_traj)), heads(ca.k(keys)), heads(ca.v(keys))
+        w = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(ca.dh), dim=-1)
+        f_c = ca.out((w @ v).transpose(-2, -3).flatten(-2))
+        traj = m.traj_head(torch.cat([q_traj, f_c], dim=-1))
+    else:
+        traj = m.traj_head(q_traj)
+    if cfg.cv_anchor:
+        v0 = agent_hist[:, :, H - 1, 2:4]
+        tf = torch.arange(1, cfg.future_steps + 1, dtype=v0.dtype) * cfg.hist_dt
+        traj = traj + v0.reshape(B, N, 1, 1, 2) * tf.reshape(1, 1, 1, -1, 1)
+    am = agent_mask.to(tok.dtype).unsqueeze(-1)
+    mode_logits = (m.mode_head(tok).squeeze(-1) * am).sum(1) / am.sum(1).clamp(min=1.0)
+    out = {"traj": traj, "risk": risk, "mode_logits": mode_logits}
+    if m.conflict_head is not None:
+        out["conflict_logit"] = m.conflict_head(torch.cat([x_agent, r_tok.amax(dim=2)], -1)).squeeze(-1)
+    return out
+
+
+@pytest.mark.parametrize("kw", [{}, {"use_risk_cross_attention": False}, {"use_conflict_head": False},
+                                {"cv_anchor": False, "risk_key_stride": 4}])
+def test_folded_decoder_equals_the_old_formulation(kw) -> None:
+    model = _model(9, **kw)
+    with torch.no_grad():  # every parameter random, so no term (bias, embedding) can hide
+        for p in model.parameters():
+            p.normal_(0.0, 0.3)
+    f = synthetic_features(3, 6, 5, n_valid_agents=[6, 3, 1], n_valid_polylines=[5, 2, 0], seed=17)
+    seen = {}
+    decode = model._decode
+
+    def spy(*args):
+        seen["args"] = args
+        return decode(*args)
+
+    model._decode = spy
+    with torch.no_grad():
+        new = model(**_tensors(f))
+        old = _old_decode(model, *seen["args"])
+    assert set(new) == set(old) == {"traj", "risk", "mode_logits"} | (
+        set() if kw.get("use_conflict_head") is False else {"conflict_logit"})
+    for name in old:
+        torch.testing.assert_close(new[name], old[name], atol=1e-5, rtol=0, msg=name)
