@@ -106,6 +106,65 @@ def _dynamic_shapes() -> dict[str, dict[int, Any]]:
     }
 
 
+# ops that only move values: folding them into an initializer keeps a parameter's numbers as they are
+_MOVE_OPS = frozenset({"Transpose", "Reshape", "Squeeze", "Unsqueeze", "Flatten", "Slice", "Gather",
+                       "Concat", "Split", "Expand", "Identity", "Shape", "Size"})
+
+
+def _fold_only_moves(parameter_names: set[str]):
+    """`should_fold` for onnxscript's constant folder: a node that reads a parameter is folded only
+    when it moves values, so every initializer of the file is one parameter (or a slice of one),
+    transposed or reshaped at most, and a state_dict can be read back exactly
+    (tools/reexport_onnx.py). Products and sums of parameters stay nodes; onnxruntime folds them
+    when it loads the model, so they cost nothing per run."""
+    from onnxscript.optimizer import FOLDED_FROM_KEY
+
+    def should_fold(node) -> bool | None:
+        if node.domain in ("", "ai.onnx") and node.op_type in _MOVE_OPS:
+            return None  # the default rules
+        for value in node.inputs:
+            if value is not None and (value.name in parameter_names
+                                      or parameter_names & set(value.meta.get(FOLDED_FROM_KEY, ()))):
+                return False
+        return None
+
+    return should_fold
+
+
+def onnx_program(model: RiskPredictor, points: int = 20, *, fold_parameters: bool = False):
+    """The dynamo export of `model` (eval mode) as a torch ONNXProgram (not saved, no metadata).
+
+    fold_parameters=False keeps every parameter verbatim in the file (`_fold_only_moves`);
+    True is the exporter's default optimisation, which also folds products of parameters into
+    one initializer (how exports before the decoder fold were made; tools/reexport_onnx.py
+    rebuilds those graphs with it)."""
+    import onnxscript.optimizer
+    from onnxscript.rewriter import onnx_fusions
+
+    cfg = model.cfg
+    wrapped = _TupleOutputs(model.eval()).eval()
+    program = torch.onnx.export(
+        wrapped,
+        example_inputs(cfg, points=points),
+        dynamo=True,
+        opset_version=OPSET,
+        input_names=list(INPUT_NAMES),
+        output_names=output_names(cfg),
+        dynamic_shapes=_dynamic_shapes(),
+        external_data=False,
+        verbose=False,
+        optimize=fold_parameters,
+    )
+    if program is None:  # pragma: no cover - dynamo=True always returns an ONNXProgram
+        raise RuntimeError("torch.onnx.export(dynamo=True) returned no program")
+    if not fold_parameters:  # what torch's ONNXProgram.optimize() runs, with the folding restricted
+        names = {n for n, _ in wrapped.named_parameters(remove_duplicate=False)}
+        names |= {n for n, _ in wrapped.named_buffers(remove_duplicate=False)}
+        onnxscript.optimizer.optimize_ir(program.model, should_fold=_fold_only_moves(names))
+        onnx_fusions.fuse(program.model)
+    return program
+
+
 def export_onnx(
     model: RiskPredictor,
     out: str | Path,
@@ -133,20 +192,7 @@ def export_onnx(
     model = model.eval()
     cfg = model.cfg
     points = polyline_points or int(feature_config.get("polyline_points", 20))
-    args = example_inputs(cfg, points=points)
-    program = torch.onnx.export(
-        _TupleOutputs(model).eval(),
-        args,
-        dynamo=True,
-        opset_version=OPSET,
-        input_names=list(INPUT_NAMES),
-        output_names=output_names(cfg),
-        dynamic_shapes=_dynamic_shapes(),
-        external_data=False,
-        verbose=False,
-    )
-    if program is None:  # pragma: no cover - dynamo=True always returns an ONNXProgram
-        raise RuntimeError("torch.onnx.export(dynamo=True) returned no program")
+    program = onnx_program(model, points)
     program.save(str(out), external_data=False)
     proto = onnx.load(str(out))
     meta = {
