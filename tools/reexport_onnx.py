@@ -2,6 +2,14 @@
 
     python tools/reexport_onnx.py SRC.onnx OUT.onnx [--graph auto|current|legacy]
                                   [--recording TRACKS.csv[.gz] ...] [--windows 64] [--tol 1e-4]
+                                  [--save-state STATE.pt] [--time-repeats 15] [--no-card]
+
+e.g. the bundled model (its card's entries are carried over; OUT goes to out/, not model/bundled/):
+
+    T=../shared/data/interaction/recorded_trackfiles
+    python tools/reexport_onnx.py model/bundled/riskscreen-small.onnx out/riskscreen-small.reexport.onnx \
+        --recording $T/DR_USA_Intersection_EP0/vehicle_tracks_002.csv.gz \
+        --recording $T/DR_USA_Roundabout_FT/vehicle_tracks_000.csv.gz --time-repeats 15
 
 There is no torch checkpoint of the bundled model, only its ONNX file, so the state_dict is read
 back from the file. How: a fresh RiskPredictor of the file's ModelConfig (`riskscreen.model_config`)
