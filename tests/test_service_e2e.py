@@ -329,7 +329,9 @@ def test_overload_returns_503_and_resource_exhausted_quickly_and_answers_accepte
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         accepted = pool.submit(lambda: HttpClient(slow_server.http_url).score(segs))
         _wait_for_depth(slow_server, 4)
-        with httpx.Client(base_url=slow_server.http_url, timeout=1.0) as c:  # a hang would raise here
+        # refused at once, not queued: a request that waited for the queue would be computed once
+        # the batch left (200, not 503); the timeouts only bound a hang on a loaded CI machine
+        with httpx.Client(base_url=slow_server.http_url, timeout=5.0) as c:
             r = c.post("/score", json=make_segment("extra"))
         assert (
             r.status_code == 503
@@ -337,10 +339,10 @@ def test_overload_returns_503_and_resource_exhausted_quickly_and_answers_accepte
             and r.json()["code"] == "RESOURCE_EXHAUSTED"
         )
         with GrpcClient(slow_server.grpc_target) as g, pytest.raises(ScoringError) as info:
-            g.score(make_segment("extra-grpc"), timeout_s=1.0)
+            g.score(make_segment("extra-grpc"), timeout_s=5.0)
         assert info.value.code == "RESOURCE_EXHAUSTED"
         with GrpcClient(slow_server.grpc_target) as g:
-            streamed = list(g.stream(iter([make_segment("extra-stream")]), timeout_s=1.0))
+            streamed = list(g.stream(iter([make_segment("extra-stream")]), timeout_s=5.0))
         assert streamed[0]["error"]["code"] == "RESOURCE_EXHAUSTED"
         assert [r["id"] for r in accepted.result(30)] == ["q0", "q1", "q2", "q3"]
     metrics = HttpClient(slow_server.http_url).get("/metrics").text
