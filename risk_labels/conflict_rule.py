@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from risk_labels.geometry import _contact_interval_cs, box_overlap
+from risk_labels.geometry import box_overlap, ttc_boxes
 from risk_labels.types import FRAME_DT_S
 
 
@@ -248,24 +248,13 @@ def pair_frame_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: Conf
     p, f = np.nonzero(ok)
     if p.size == 0:
         return ttc
-    d = rel[p, :, f]  # (n, 4) offsets and relative velocities at the surviving (pair, frame)s
     a, b = ii[p], jj[p]
-    psi_a, psi_b = psi[a, f], psi[b, f]
-    ca, sa, cb, sb = np.cos(psi_a), np.sin(psi_a), np.cos(psi_b), np.sin(psi_b)
-    # parallel sideswipes (`parallel_sideswipe`, on the offsets and the cos/sin computed once)
-    dpsi = np.abs(_wrap(psi_a - psi_b))
-    mean = np.arctan2(sa + sb, ca + cb)
-    lateral = np.abs(-d[:, 0] * np.sin(mean) + d[:, 1] * np.cos(mean))
-    side = (dpsi <= math.radians(cfg.parallel_heading_deg) + 1e-12) & (lateral >= (width[a] + width[b]) / 2)
-    keep = ~side
-    p, f, a, b, d = rows[p[keep]], f[keep], a[keep], b[keep], d[keep]
-    # exact box TTC (`ttc_boxes` on the offsets and the cos/sin computed once)
-    enter, leave = _contact_interval_cs(d[:, 0], d[:, 1], d[:, 2], d[:, 3], ca[keep], sa[keep],
-                                        0.5 * length[a], 0.5 * width[a], cb[keep], sb[keep],
-                                        0.5 * length[b], 0.5 * width[b])
-    first = np.maximum(enter, 0.0)
-    hit = (first <= leave) & (first <= horizon)
-    ttc[p, f] = np.where(hit, first, np.inf)
+    side = parallel_sideswipe(x[a, f], y[a, f], psi[a, f], width[a], x[b, f], y[b, f], psi[b, f],
+                              width[b], cfg.parallel_heading_deg)
+    p, f, a, b = rows[p[~side]], f[~side], a[~side], b[~side]
+    ttc[p, f] = ttc_boxes(x[a, f], y[a, f], psi[a, f], length[a], width[a], vx[a, f], vy[a, f],
+                          x[b, f], y[b, f], psi[b, f], length[b], width[b], vx[b, f], vy[b, f],
+                          horizon=horizon)
     return ttc
 
 
