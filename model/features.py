@@ -274,6 +274,17 @@ def _flatten(polylines: Sequence[Polyline]) -> tuple[np.ndarray, np.ndarray, lis
     return flat, off, [pl.type for pl in polylines]
 
 
+def _nearest_polylines(res: np.ndarray, agent_xy: np.ndarray, origin: np.ndarray, count: int) -> np.ndarray:
+    """Indices (sorted) of the `count` resampled polylines res (M, P, 2) nearest to the agents'
+    positions (or to the origin without agents); ties keep input order."""
+    if len(agent_xy):
+        gap = np.hypot(res[:, :, None, 0] - agent_xy[:, 0], res[:, :, None, 1] - agent_xy[:, 1])
+        d = gap.min(axis=(1, 2))
+    else:
+        d = np.hypot(res[..., 0] - origin[0], res[..., 1] - origin[1]).min(axis=1)
+    return np.sort(np.argsort(d, kind="stable")[:count])
+
+
 def _prepare(
     polylines: Sequence[Polyline], origin: np.ndarray, agent_xy: np.ndarray, cfg: FeatureConfig
 ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
@@ -286,13 +297,7 @@ def _prepare(
     piece, lo, hi = split_intervals(totals, cfg.polyline_max_length_m)
     res = resample_intervals(pts, off, piece, lo, hi, cfg.polyline_points, arc)
     if len(piece) > cfg.max_polylines:
-        if len(agent_xy):
-            d = np.hypot(res[:, :, None, 0] - agent_xy[:, 0], res[:, :, None, 1] - agent_xy[:, 1]).min(
-                axis=(1, 2)
-            )
-        else:
-            d = np.hypot(res[..., 0] - origin[0], res[..., 1] - origin[1]).min(axis=1)
-        keep = np.sort(np.argsort(d, kind="stable")[: cfg.max_polylines])
+        keep = _nearest_polylines(res, agent_xy, origin, cfg.max_polylines)
         piece, lo, hi, res = piece[keep], lo[keep], hi[keep], res[keep]
     kept_pts, kept_off = interval_points_flat(pts, off, piece, lo, hi)
     kept_types = [types[parent[q]] for q in piece]
@@ -621,15 +626,8 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
         # `resample_intervals` on the segment's own polylines (np.interp over its keys alone)
         q, ks = q_all[k0:k1], key[p0:p1]
         res = np.stack([np.interp(q, ks, pts[p0:p1, 0]), np.interp(q, ks, pts[p0:p1, 1])], axis=-1)
-        if k1 - k0 > cfg.max_polylines:  # as `_prepare`: the nearest to the agents (or the origin)
-            agent_xy, origin = agent_xy_of[s], origins[s]
-            if len(agent_xy):
-                d = np.hypot(res[:, :, None, 0] - agent_xy[:, 0], res[:, :, None, 1] - agent_xy[:, 1]).min(
-                    axis=(1, 2)
-                )
-            else:
-                d = np.hypot(res[..., 0] - origin[0], res[..., 1] - origin[1]).min(axis=1)
-            sel = np.sort(np.argsort(d, kind="stable")[: cfg.max_polylines])
+        if k1 - k0 > cfg.max_polylines:  # as `_prepare`
+            sel = _nearest_polylines(res, agent_xy_of[s], origins[s], cfg.max_polylines)
             keep, res = keep[sel], res[sel]
         kept.append(keep)
         res_of.append(res)
