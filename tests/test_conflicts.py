@@ -209,18 +209,9 @@ def test_fast_equals_reference_on_real_windows(gl_recording_path):
 
     rec = load_recording(gl_recording_path)
     checked = 0
-    for start in range(0, 1200, 40):
-        last = start + H - 1
-        ag = np.flatnonzero(rec.valid[:, last])[:12]
-        sl = slice(start, start + H + F)
-        tracks = WindowTracks(
-            agent_ids=[str(t) for t in rec.track_ids[ag]], agent_types=list(rec.agent_type[ag]),
-            length=rec.length[ag], width=rec.width[ag], x=rec.x[ag, sl], y=rec.y[ag, sl],
-            vx=rec.vx[ag, sl], vy=rec.vy[ag, sl], psi=rec.psi[ag, sl], valid=rec.valid[ag, sl],
-            n_history=H, dt=rec.dt,
-        )
+    for tracks in _real_windows(rec, max_agents=12):
         _both(tracks)
-        checked += len(ag) >= 2
+        checked += len(tracks.agent_ids) >= 2
     assert checked >= 10  # enough multi-agent windows were compared
 
 
@@ -235,6 +226,20 @@ def cull(request, monkeypatch):
     if request.param == "culled":
         monkeypatch.setattr(rule, "_CULL_MIN_ENTRIES", 0)
     return request.param
+
+
+def _real_windows(rec, max_agents: int):
+    """WindowTracks of every 40th window start of a recording: the first `max_agents` agents
+    present at the window's last history frame."""
+    for start in range(0, 1200, 40):
+        ag = np.flatnonzero(rec.valid[:, start + H - 1])[:max_agents]
+        sl = slice(start, start + H + F)
+        yield WindowTracks(
+            agent_ids=[str(t) for t in rec.track_ids[ag]], agent_types=list(rec.agent_type[ag]),
+            length=rec.length[ag], width=rec.width[ag], x=rec.x[ag, sl], y=rec.y[ag, sl],
+            vx=rec.vx[ag, sl], vy=rec.vy[ag, sl], psi=rec.psi[ag, sl], valid=rec.valid[ag, sl],
+            n_history=H, dt=rec.dt,
+        )
 
 
 def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -290,16 +295,8 @@ def test_pair_frame_ttc_equals_the_reference_on_real_windows(gl_recording_path, 
 
     rec = load_recording(gl_recording_path)
     cfg, closing = ConflictConfig(), 0
-    for start in range(0, 1200, 40):
-        ag = np.flatnonzero(rec.valid[:, start + H - 1])[:20]
-        sl = slice(start, start + H + F)
-        tracks = WindowTracks(
-            agent_ids=[str(t) for t in rec.track_ids[ag]], agent_types=list(rec.agent_type[ag]),
-            length=rec.length[ag], width=rec.width[ag], x=rec.x[ag, sl], y=rec.y[ag, sl],
-            vx=rec.vx[ag, sl], vy=rec.vy[ag, sl], psi=rec.psi[ag, sl], valid=rec.valid[ag, sl],
-            n_history=H, dt=rec.dt,
-        )
-        i, j = _all_pairs(len(ag))
+    for tracks in _real_windows(rec, max_agents=20):
+        i, j = _all_pairs(len(tracks.agent_ids))
         ref = pair_frame_ttc_reference(tracks, i, j, cfg)
         assert np.array_equal(pair_frame_ttc(tracks, i, j, cfg), ref)
         closing += int(np.isfinite(ref).any())
