@@ -75,37 +75,6 @@ def predicted_states(xy: np.ndarray, last_xy: np.ndarray, last_psi: np.ndarray, 
     return v[..., 0], v[..., 1], filled
 
 
-def expanded_tracks(segment, future_xy: np.ndarray, agents: np.ndarray, dt: float) -> WindowTracks:
-    """History + mode-k future of `agents` (indices into the segment) for every mode, stacked.
-
-    future_xy (n_seg, K, F, 2) in the input frame; rows k * len(agents) + a of the result.
-    """
-    agents = np.asarray(agents, dtype=np.int64)
-    n, k_modes = agents.size, future_xy.shape[1]
-    hx, hy = np.asarray(segment.x)[agents], np.asarray(segment.y)[agents]
-    hvx, hvy = np.asarray(segment.vx)[agents], np.asarray(segment.vy)[agents]
-    hpsi, hvalid = np.asarray(segment.heading)[agents], np.asarray(segment.valid, bool)[agents]
-    xy = np.asarray(future_xy, dtype=np.float64)[agents]  # (n, K, F, 2)
-    last = hvalid.shape[1] - 1
-    vx, vy, psi = predicted_states(xy, np.stack([hx[:, last], hy[:, last]], -1), hpsi[:, last], dt)
-
-    def stack(hist: np.ndarray, fut: np.ndarray) -> np.ndarray:  # (n, H), (n, K, F) -> (K n, H + F)
-        h = np.broadcast_to(hist[None], (k_modes,) + hist.shape)
-        return np.concatenate([h, fut.transpose(1, 0, 2)], axis=2).reshape(k_modes * n, -1)
-
-    f = xy.shape[2]
-    types = [segment.agent_types[a] for a in agents.tolist()]
-    return WindowTracks(
-        agent_ids=[f"{k}:{a}" for k in range(k_modes) for a in agents.tolist()],
-        agent_types=types * k_modes,
-        length=np.tile(np.asarray(segment.length, dtype=np.float64)[agents], k_modes),
-        width=np.tile(np.asarray(segment.width, dtype=np.float64)[agents], k_modes),
-        x=stack(hx, xy[..., 0]), y=stack(hy, xy[..., 1]), vx=stack(hvx, vx), vy=stack(hvy, vy),
-        psi=stack(hpsi, psi), valid=stack(hvalid, np.ones((n, k_modes, f), bool)),
-        n_history=hvalid.shape[1], dt=dt,
-    )
-
-
 def future_ssm(segment, future_xy: np.ndarray, probs: np.ndarray, real: np.ndarray, dt: float,
                cfg: ConflictConfig | None = None) -> FutureSSM:
     """The measures of one segment from its K predicted futures (see the module docstring).
@@ -136,18 +105,18 @@ def _batch_tracks(segments, futures, agents_of, dt: float) -> WindowTracks:
     """History + every mode's predicted future of the given agents of all segments, as one track set.
 
     Agent-major rows: agent g (the g-th selected agent over all segments, in order) in mode k is
-    row g * K + k. The same states as `expanded_tracks` per segment (whose rows are mode-major):
+    row g * K + k. The same states as the per-segment stacking it replaced (mode-major rows,
+    `tests/fast_path_reference.expanded_tracks`):
     only the row order differs, which the per-row kernels do not see. Ids and types are left
     empty (the kernels use neither).
     """
-    hist = {name: np.concatenate([np.asarray(getattr(seg, name), dtype=np.float64)[ag]
-                                  for seg, ag in zip(segments, agents_of, strict=True)])
-            for name in ("x", "y", "vx", "vy", "heading")}
-    hvalid = np.concatenate([np.asarray(seg.valid, bool)[ag]
-                             for seg, ag in zip(segments, agents_of, strict=True)])
-    size = {name: np.concatenate([np.asarray(getattr(seg, name), dtype=np.float64)[ag]
-                                  for seg, ag in zip(segments, agents_of, strict=True)])
-            for name in ("length", "width")}
+    def gather(name: str, dtype=np.float64) -> np.ndarray:  # the selected agents' rows, all segments
+        return np.concatenate([np.asarray(getattr(seg, name), dtype=dtype)[ag]
+                               for seg, ag in zip(segments, agents_of, strict=True)])
+
+    hist = {name: gather(name) for name in ("x", "y", "vx", "vy", "heading")}
+    hvalid = gather("valid", bool)
+    size = {name: gather(name) for name in ("length", "width")}
     xy = np.concatenate([np.asarray(fut, dtype=np.float64)[ag]
                          for fut, ag in zip(futures, agents_of, strict=True)])  # (G, K, F, 2)
     g, k_modes, f = xy.shape[:3]

@@ -29,11 +29,42 @@ from model.features import (
     to_local,
     wrap_angle,
 )
-from model.future_ssm import FUTURE_CONFLICTS, MIN_TTC_S, FutureSSM, _empty, expanded_tracks
+from model.future_ssm import FUTURE_CONFLICTS, MIN_TTC_S, FutureSSM, _empty, predicted_states
 from model.polylines import drop_repeated_points, local_arc_length, polyline_lengths, pose_at_middle
 from risk_labels.conflict_rule import ConflictConfig, WindowTracks, pair_pet, parallel_sideswipe
 from risk_labels.geometry import ttc_boxes
 from risk_labels.types import normalise_agent_type
+
+
+def expanded_tracks(segment, future_xy: np.ndarray, agents: np.ndarray, dt: float) -> WindowTracks:
+    """History + mode-k future of `agents` (indices into the segment) for every mode, stacked.
+
+    future_xy (n_seg, K, F, 2) in the input frame; rows k * len(agents) + a of the result.
+    """
+    agents = np.asarray(agents, dtype=np.int64)
+    n, k_modes = agents.size, future_xy.shape[1]
+    hx, hy = np.asarray(segment.x)[agents], np.asarray(segment.y)[agents]
+    hvx, hvy = np.asarray(segment.vx)[agents], np.asarray(segment.vy)[agents]
+    hpsi, hvalid = np.asarray(segment.heading)[agents], np.asarray(segment.valid, bool)[agents]
+    xy = np.asarray(future_xy, dtype=np.float64)[agents]  # (n, K, F, 2)
+    last = hvalid.shape[1] - 1
+    vx, vy, psi = predicted_states(xy, np.stack([hx[:, last], hy[:, last]], -1), hpsi[:, last], dt)
+
+    def stack(hist: np.ndarray, fut: np.ndarray) -> np.ndarray:  # (n, H), (n, K, F) -> (K n, H + F)
+        h = np.broadcast_to(hist[None], (k_modes,) + hist.shape)
+        return np.concatenate([h, fut.transpose(1, 0, 2)], axis=2).reshape(k_modes * n, -1)
+
+    f = xy.shape[2]
+    types = [segment.agent_types[a] for a in agents.tolist()]
+    return WindowTracks(
+        agent_ids=[f"{k}:{a}" for k in range(k_modes) for a in agents.tolist()],
+        agent_types=types * k_modes,
+        length=np.tile(np.asarray(segment.length, dtype=np.float64)[agents], k_modes),
+        width=np.tile(np.asarray(segment.width, dtype=np.float64)[agents], k_modes),
+        x=stack(hx, xy[..., 0]), y=stack(hy, xy[..., 1]), vx=stack(hvx, vx), vy=stack(hvy, vy),
+        psi=stack(hpsi, psi), valid=stack(hvalid, np.ones((n, k_modes, f), bool)),
+        n_history=hvalid.shape[1], dt=dt,
+    )
 
 
 def pair_frame_ttc_reference(tracks: WindowTracks, i: np.ndarray, j: np.ndarray,
