@@ -573,8 +573,7 @@ def _segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray, n_
     d[1:] = np.hypot(points[1:, 0] - points[:-1, 0], points[1:, 1] - points[:-1, 1])
     starts = offsets[:-1][counts > 0]
     d[starts] = 0.0
-    c = np.cumsum(d) if n_seg == 1 else _cumsum_per_group(
-        d, np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64))
+    c = _cumsum_per_group(d, np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64))
     return c - np.repeat(c[starts], counts[counts > 0])
 
 
@@ -584,9 +583,6 @@ def _segment_keys(offsets: np.ndarray, arc: np.ndarray, totals: np.ndarray, seg_
     point its segment-local key, per polyline its segment-local base (bit for bit)."""
     if len(totals) == 0:
         return np.zeros(len(arc)), np.zeros(0)
-    if n_seg == 1:
-        base = np.concatenate([[0.0], np.cumsum(totals + 1.0)[:-1]])
-        return arc + np.repeat(base, np.diff(offsets)), base
     inclusive = _cumsum_per_group(totals + 1.0, np.bincount(seg_of, minlength=n_seg).astype(np.int64))
     base = np.zeros(len(totals))
     follows = np.zeros(len(totals), dtype=bool)
