@@ -9,6 +9,7 @@ cannot drift apart.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import typing
 from collections.abc import Mapping
@@ -163,8 +164,14 @@ def env_var(name: str) -> str:
     return ENV_PREFIX + name.upper()
 
 
+@functools.cache
+def _knob_types() -> dict[str, Any]:
+    # resolving the hints costs about 1 ms, and every CLI start asks once per knob
+    return typing.get_type_hints(ServiceConfig)
+
+
 def knob_type(name: str) -> Any:
-    return typing.get_type_hints(ServiceConfig)[name]
+    return _knob_types()[name]
 
 
 def parse_knob(name: str, text: str) -> Any:
