@@ -233,17 +233,19 @@ def test_a_segment_the_feature_builder_rejects_scores_nan_and_the_rest_survive(s
 
 
 def test_parallel_screening_writes_the_same_table(tmp_path, tiny_model):
-    """Two recording files scored in two worker processes give exactly the single-process table."""
+    """Two recording files scored in two worker processes, each file cut into parts, give exactly
+    the single-process table."""
     import pandas as pd
 
     data = tmp_path / "data"
     _write_recording(data / "DR_TEST_Synthetic")
     _write_recording(data / "DR_TEST_Other")
     tables = []
-    for workers in ("1", "2"):
+    for workers in ("1", "2"):  # batches of 4: with 2 workers each shard is cut into 4 parts
         out = tmp_path / f"ranked_{workers}.parquet"
         r = runner.invoke(app, ["screen", str(data), "--model", str(tiny_model), "--cache-dir",
-                                str(tmp_path / "cache"), "--out", str(out), "-j", workers])
+                                str(tmp_path / "cache"), "--out", str(out), "-j", workers,
+                                "--batch-size", "4"])
         assert r.exit_code == 0, r.output
         tables.append(pd.read_parquet(out))
     assert len(tables[0]) == 34
@@ -295,3 +297,57 @@ def test_batch_order_groups_shapes_and_changes_no_score(tiny_model):
     for name in ("score", "conflict_probability", *EVIDENCE):
         np.testing.assert_allclose(grouped[name][rows], plain[name], rtol=1e-6, atol=1e-7, err_msg=name)
     assert list(grouped["label"][rows]) == list(plain["label"])
+
+
+@pytest.mark.parametrize("workers, batch, sizes", [(2, 4, [17, 17, 3, 0]), (2, 32, [300, 297, 137, 40, 1]),
+                                                   (1, 32, [300, 137]), (4, 8, [1000, 9, 8])])
+def test_plan_parts_cuts_whole_batches_that_cover_every_window_once(workers, batch, sizes):
+    from training.screen import plan_parts
+
+    shards = [(f"s{k}.npz", n) for k, n in enumerate(sizes)]
+    parts = plan_parts(shards, workers, batch)
+    assert [p.windows for p in parts] == sorted((p.windows for p in parts), reverse=True)  # largest first
+    for shard, n in shards:
+        mine = [p for p in parts if p.shard == shard]
+        positions = [p.positions(batch, n) for p in mine]
+        assert [len(q) for q in positions] == [p.windows for p in mine]
+        assert sorted(np.concatenate(positions).tolist()) == list(range(n))  # each window once
+        for q in positions:  # whole batches of the uncut shard, in order
+            starts = q[::batch]
+            assert (starts % batch == 0).all() and np.all(np.diff(q) > 0)
+            assert all(len(q[k:k + batch]) == min(batch, n - q[k]) for k in range(0, len(q), batch))
+        if workers == 1:
+            assert len(mine) == 1
+    if workers > 1 and sum(sizes) >= 4 * workers * batch:
+        assert len(parts) >= 2 * workers  # enough parts for the workers to finish together
+
+
+def test_arrow_columns_round_trip_without_pandas():
+    """The ranked table's columns go to Arrow and back exactly (strings with non-ASCII letters,
+    NaN and inf floats, booleans, large ints, empty columns), in a process without pandas."""
+    import subprocess
+    import sys
+
+    code = """
+import sys
+import numpy as np
+import pyarrow as pa
+from training.screen import arrow_column, numpy_column
+cols = {"s": (np.array(["a", "", "Zürich|Straße", "x" * 300], dtype=object), pa.string()),
+        "f": (np.array([0.5, np.nan, -np.inf, 1e300]), pa.float64()),
+        "b": (np.array([True, False, False, True, True, False, True, True, True]), pa.bool_()),
+        "i": (np.array([2**62, -1, 0, 7]), pa.int64()),
+        "e": (np.zeros(0), pa.float64())}
+for name, (values, kind) in cols.items():
+    table = pa.table({name: arrow_column(values, kind)})
+    assert table.column(name).to_pylist() == values.tolist() or name == "f", name
+    back = numpy_column(table, name)
+    assert back.tolist() == values.tolist() or name == "f", name
+    if name == "f":
+        np.testing.assert_array_equal(back, values)
+assert "pandas" not in sys.modules
+print("ok")
+"""
+    root = Path(__file__).resolve().parents[1]
+    res = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr

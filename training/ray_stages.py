@@ -115,12 +115,6 @@ def build_cache_with_ray(
 # ---------------------------------------------------------------------------------------------
 
 
-def _kept(name: str, keep_names: set[str] | None) -> bool:
-    from training.cache import recording_file
-
-    return keep_names is None or name in keep_names or recording_file(name) in keep_names
-
-
 class PrepareWindowsTask:
     """Step 1 for one recording file: its shard (reused or built) and the kept window indices, in
     batching order (`training.screen.shape_order`)."""
@@ -132,15 +126,12 @@ class PrepareWindowsTask:
         self.keep_names = None if keep_names is None else set(keep_names)
 
     def __call__(self, path: Path) -> dict[str, Any]:
-        from training.screen import shape_order, window_shards
+        from training.screen import batch_indices, keep_recordings, window_shards
 
         cache_dir, feature_cfg, maps_dir, labels = self.args
         [(shard, n)] = window_shards([path], cache_dir, feature_cfg, maps_dir=maps_dir, labels_table=labels,
                                      workers=1, progress=False)
-        with np.load(shard, allow_pickle=False) as z:
-            kept = np.array([_kept(r, self.keep_names) for r in z["recording"].tolist()], dtype=bool)
-            agents, polylines = z["num_agents"][kept], z["poly_count"][kept]
-        indices = np.flatnonzero(kept)[shape_order(agents, polylines)].tolist()  # as screen_shard batches
+        indices = batch_indices(shard, keep_recordings(self.keep_names)).tolist()  # as screen_part batches
         return {"rows": len(indices), "output": str(shard), "indices": indices}
 
 
@@ -163,7 +154,7 @@ class ScreenActor:
         from training.cache import load_shard
 
         if shard not in self._shards:
-            self._shards[shard] = load_shard(shard)
+            self._shards[shard] = load_shard(shard, validate=self.model.feature_cfg)
             while len(self._shards) > 2:  # a batch spans at most a few files; keep memory flat
                 self._shards.popitem(last=False)
         self._shards.move_to_end(shard)
@@ -198,7 +189,7 @@ class ScreenActor:
 
 def _plan_blocks(prepared: list[tuple[int, str, list[int]]], batch_size: int, actors: int):
     """Arrow blocks of window rows in file order, cut into the local path's batches (per file, as
-    `training.screen.screen_shard` cuts them); a block holds whole batches, about one file's worth
+    `training.screen.screen_part` cuts them); a block holds whole batches, about one file's worth
     (at least 4 blocks per actor when there are enough)."""
     import pyarrow as pa
 

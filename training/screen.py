@@ -30,11 +30,12 @@ Scenario aggregation of the model (`ScreenConfig.aggregation`):
 - from the per-agent, per-step risk r[n, f] = sum_k p_k risk[n, k, f] over real agents:
   `max` (= `model_risk`), `mean`, `topk-mean` (mean of the `top_k_agents` largest peaks).
 
-Streaming: windows are scored shard by shard (in `workers` processes, one onnxruntime session per
-model per process; within a shard, windows of similar shape are batched together, `shape_order`)
-and each shard's rows are appended to a temporary Parquet file as they come;
+Streaming: windows are scored in parts of shards (in `workers` processes, one onnxruntime session
+per model per process; within a shard, windows of similar shape are batched together,
+`shape_order`, and large shards are cut at batch boundaries so that the workers finish together,
+`plan_parts`) and each part's rows are appended to a temporary Parquet file as they come;
 only the final sort by score reads the (columnar, compact) table back. `screen_stream` yields the
-per-shard row batches, so other sinks (a database, Ray) consume the same rows.
+per-part row batches, so other sinks (a database, Ray) consume the same rows.
 """
 
 from __future__ import annotations
@@ -309,14 +310,73 @@ def shape_order(num_agents: Sequence[int], num_polylines: Sequence[int]) -> np.n
     (stable). A batch pads to its largest window and the network's cost grows with the agent pairs,
     so neighbours in time (whose agent counts differ) cost more together than sorted ones (about
     20% of onnxruntime's time on real shards, bench/profile_screen.py). The local path
-    (`screen_shard`) and Ray (`ray_stages.PrepareWindowsTask`) both use it, so their batches agree."""
+    (`screen_part`) and Ray (`ray_stages.PrepareWindowsTask`) both use it, so their batches agree."""
     return np.lexsort((np.asarray(num_polylines, dtype=np.int64), np.asarray(num_agents, dtype=np.int64)))
 
 
 def in_batch_order(windows: Sequence[Any]) -> list[Any]:
-    """`windows` in `shape_order` (how `screen_shard` batches one shard's windows)."""
+    """`windows` in `shape_order` (how `screen_part` batches one shard's windows)."""
     order = shape_order([w.num_agents for w in windows], [len(w.segment.polylines) for w in windows])
     return [windows[i] for i in order]
+
+
+def keep_recordings(names: Iterable[str] | None) -> Callable[[str], bool] | None:
+    """keep(recording name) for a set of recording names or recording files (None keeps all)."""
+    if names is None:
+        return None
+    from training.cache import recording_file
+
+    wanted = frozenset(names)
+    return lambda name: name in wanted or recording_file(name) in wanted
+
+
+def batch_indices(shard: str | Path, keep: Callable[[str], bool] | None = None) -> np.ndarray:
+    """Indices of the windows of `shard` that `keep(recording name)` keeps, in batching order
+    (`shape_order`), read from the shard's index arrays without building a window."""
+    with np.load(shard, allow_pickle=False) as z:
+        names = z["recording"].tolist()
+        agents, polylines = z["num_agents"], z["poly_count"]
+    kept = np.flatnonzero(np.array([keep is None or keep(r) for r in names], dtype=bool))
+    return kept[shape_order(agents[kept], polylines[kept])]
+
+
+PARTS_PER_WORKER = 4
+"""`plan_parts` cuts the run into about this many parts per worker, so that no worker idles while
+another finishes a large shard (one part of a shard costs one more read of its arrays)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ShardPart:
+    """Batches index, index + count, index + 2 count, ... of one shard (its windows in batching
+    order, `batch_indices`, cut every batch_size): one task of a screen worker. A part holds whole
+    batches of the shard, so the batches, and so the scores, do not depend on the cut; taking every
+    count-th batch gives each part a like share of small and large windows (batching order sorts
+    them by agent count)."""
+
+    shard: str
+    index: int
+    count: int
+    windows: int  # planned (before any recording filter), for the progress bar
+
+    def positions(self, batch_size: int, n: int) -> np.ndarray:
+        """Positions, among the shard's `n` kept windows in batching order, of this part's windows."""
+        starts = range(self.index * batch_size, n, self.count * batch_size)
+        return np.array([p for s in starts for p in range(s, min(s + batch_size, n))], dtype=np.int64)
+
+
+def plan_parts(shards: Sequence[tuple[Path, int]], workers: int, batch_size: int) -> list[ShardPart]:
+    """The shards (path, window count) cut into parts of whole batches, largest first (longest
+    processing time first: the small parts at the end fill the gaps), about PARTS_PER_WORKER per
+    worker over the run. With one worker, one part per shard."""
+    total = sum(n for _, n in shards)
+    target = max(total, 1) if workers <= 1 else max(batch_size, total // (workers * PARTS_PER_WORKER))
+    parts = []
+    for shard, n in shards:
+        batches = max(1, -(-n // batch_size))
+        count = min(batches, max(1, round(n / target)))
+        sizes = [min(batch_size, n - b * batch_size) for b in range(batches)]
+        parts += [ShardPart(str(shard), i, count, sum(sizes[i::count])) for i in range(count)]
+    return sorted(parts, key=lambda p: -p.windows)  # stable: shard order among equal parts
 
 
 def _batches(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
@@ -391,50 +451,48 @@ def _init_worker(job: ScreenJob) -> None:
     _WORKER["extra"] = {name: OnnxScreener(path, job.cfg) for name, path in job.extra.items()}
 
 
-def _keep(job: ScreenJob, name: str) -> bool:
-    from training.cache import recording_file
-
-    return job.keep is None or name in job.keep or recording_file(name) in job.keep
-
-
-def screen_shard(shard: str | Path) -> tuple[dict[str, np.ndarray], int]:
-    """Rows of one shard in a worker (after `_init_worker`), and how many windows it rejected."""
+def screen_part(part: ShardPart) -> tuple[dict[str, np.ndarray], int]:
+    """Rows of one shard part in a worker (after `_init_worker`), and how many windows it rejected."""
     from training.cache import load_shard
 
     job: ScreenJob = _WORKER["job"]
     model = _WORKER["model"]
     before = model.rejected
-    windows = in_batch_order([w for w in load_shard(shard) if _keep(job, w.recording)])
+    indices = batch_indices(part.shard, keep_recordings(job.keep))
+    indices = indices[part.positions(job.cfg.batch_size, len(indices))]
+    windows = load_shard(part.shard, indices, validate=model.feature_cfg)
     cols = screen_windows(windows, model, _WORKER["extra"], job.cfg)
     return cols, model.rejected - before
 
 
 def screen_stream(shards: Sequence[tuple[Path, int]], job: ScreenJob, progress: bool = True
                   ) -> Iterator[tuple[dict[str, np.ndarray], int]]:
-    """(rows, rejected) of every shard as it is finished, in `job.cfg.workers` processes.
+    """(rows, rejected) of every shard part (`plan_parts`) as it is finished, in `job.cfg.workers`
+    processes.
 
-    Row order across shards follows completion (the ranked table is sorted afterwards); each
-    worker holds its own sessions, so the models are loaded `workers` times, not once per shard.
+    Row order follows completion (the ranked table is sorted afterwards); each worker holds its
+    own sessions, so the models are loaded `workers` times, not once per part.
     """
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from risk_labels.progress import progress as progress_bar
 
+    parts = plan_parts(shards, job.cfg.workers, job.cfg.batch_size)
     total = sum(n for _, n in shards)
     with progress_bar(total=total, desc="screen", unit="window", disable=not progress) as bar:
-        if job.cfg.workers <= 1 or len(shards) <= 1:
+        if job.cfg.workers <= 1 or len(parts) <= 1:
             _init_worker(job)
-            for shard, n in shards:
-                cols, rejected = screen_shard(shard)
-                bar.update(n)
+            for part in parts:
+                cols, rejected = screen_part(part)
+                bar.update(part.windows)
                 yield cols, rejected
             return
         pool = ProcessPoolExecutor(max_workers=job.cfg.workers, initializer=_init_worker, initargs=(job,))
         with pool:
-            futures = {pool.submit(screen_shard, str(shard)): n for shard, n in shards}
+            futures = {pool.submit(screen_part, part): part for part in parts}
             for fut in as_completed(futures):
                 cols, rejected = fut.result()
-                bar.update(futures[fut])
+                bar.update(futures[fut].windows)
                 yield cols, rejected
 
 
@@ -472,7 +530,7 @@ class RankedWriter:
         if n == 0:
             return
         schema = _schema(self.columns)
-        arrays = [pa.array(_plain(cols[c]), type=schema.field(c).type) for c in self.columns]
+        arrays = [arrow_column(cols[c], schema.field(c).type) for c in self.columns]
         self._writer.write_table(pa.Table.from_arrays(arrays, schema=schema))
         self.rows += n
 
@@ -482,12 +540,12 @@ class RankedWriter:
         import pyarrow.parquet as pq
 
         self._writer.close()
-        table = pq.read_table(self.partial)
-        order = rank_order(table.column("score").to_numpy(),
-                           table.column("recording").to_numpy(zero_copy_only=False),
-                           table.column("start_frame").to_numpy())
-        table = table.take(pa.array(order))
-        table = table.add_column(0, pa.field("rank", pa.int64()), pa.array(np.arange(1, len(order) + 1)))
+        table = pq.ParquetFile(self.partial).read()  # not pq.read_table: its datasets import pandas
+        order = rank_order(numpy_column(table, "score"), numpy_column(table, "recording"),
+                           numpy_column(table, "start_frame"))
+        table = table.take(arrow_column(order, pa.int64()))
+        table = table.add_column(0, pa.field("rank", pa.int64()), arrow_column(np.arange(1, len(order) + 1),
+                                                                                pa.int64()))
         table = table.replace_schema_metadata({METADATA_KEY: json.dumps(meta, sort_keys=True).encode()})
         tmp = self.out.with_name(f".{self.out.name}.{os.getpid()}.tmp")
         pq.write_table(table, tmp)
@@ -500,9 +558,35 @@ class RankedWriter:
         self.partial.unlink(missing_ok=True)
 
 
-def _plain(values: np.ndarray) -> Any:
+def arrow_column(values: Any, kind: Any) -> Any:
+    """A pyarrow array (no nulls) of one int64, float64, bool or string column, built from its
+    buffers: `pa.array` imports pandas on its first call (a quarter of a second of CPU per screen
+    process, while the workers need both cores)."""
+    import pyarrow as pa
+
     v = np.asarray(values)
-    return v.tolist() if v.dtype.kind in "OU" else v
+    if pa.types.is_string(kind):
+        data = [str(x).encode() for x in v.tolist()]
+        offsets = np.zeros(len(data) + 1, dtype=np.int32)
+        np.cumsum([len(b) for b in data], out=offsets[1:])
+        buffers = [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))]
+    elif pa.types.is_boolean(kind):
+        buffers = [None, pa.py_buffer(np.packbits(v.astype(bool), bitorder="little"))]
+    else:
+        buffers = [None, pa.py_buffer(np.ascontiguousarray(v, dtype=kind.to_pandas_dtype()))]
+    return pa.Array.from_buffers(kind, len(v), buffers)
+
+
+def numpy_column(table: Any, name: str) -> np.ndarray:
+    """One column of an Arrow table as numpy (no nulls), read from its buffers or as Python strings:
+    pyarrow's `to_numpy` imports pandas (see `arrow_column`)."""
+    import pyarrow as pa
+
+    col = table.column(name).combine_chunks()
+    if pa.types.is_string(col.type) or pa.types.is_boolean(col.type):
+        return np.asarray(col.to_pylist())
+    dtype = np.dtype(col.type.to_pandas_dtype())
+    return np.frombuffer(col.buffers()[1], dtype=dtype, count=len(col), offset=col.offset * dtype.itemsize)
 
 
 def rank_order(score: np.ndarray, recording: np.ndarray, start_frame: np.ndarray) -> np.ndarray:
@@ -529,7 +613,7 @@ def write_ranked(ranked: dict[str, np.ndarray], out: str | Path, meta: dict[str,
     import pyarrow.parquet as pq
 
     schema = _schema(list(ranked), meta)
-    arrays = [pa.array(_plain(ranked[c]), type=schema.field(c).type) for c in ranked]
+    arrays = [arrow_column(ranked[c], schema.field(c).type) for c in ranked]
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_arrays(arrays, schema=schema), out)
