@@ -15,6 +15,7 @@ import math
 import re
 import time
 import uuid
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -29,6 +30,9 @@ from starlette.requests import ClientDisconnect
 from service.core import InputError, ScoringCore
 from service.errors import PayloadTooLarge, ServiceError, WrongContentType
 from service.logs import log_request
+from service.metrics import Metrics
+from service.runtime import ModelRuntime
+from service.schemas import Schemas
 from service.security import API_KEY_HEADER, HTTP_EXEMPT, key_ok, load_api_keys
 
 REQUEST_ID_HEADER = "x-request-id"
@@ -257,13 +261,34 @@ def create_app(core: ScoringCore) -> FastAPI:
         docs_url=None,  # served below from the installed swagger-ui-bundle: works offline
         redoc_url=None,
     )
-    schemas = core.schemas
-    metrics = core.metrics
-    # parsing large bodies: its own threads (not the model's, not asyncio's default executor)
-    decode_pool = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="riskscreen-decode")
-    retry_after = {"Retry-After": str(core.cfg.retry_after_s)}
+    _add_request_context(app, core.metrics, load_api_keys(core.cfg))
+    _add_score_route(app, core)
+    _add_health_routes(app, core)
+    _add_info_routes(app, core)
+    _add_inference_protocol_routes(app, core)
+    _add_docs(app)
+    app.openapi = _openapi_with_segment_models(app, core.schemas)
+    app.add_middleware(_KeepRawReceive)  # added last = outermost
+    return app
 
-    api_keys = load_api_keys(core.cfg)
+
+# Route handlers below carry no docstrings on purpose: FastAPI would publish one as the operation's
+# description and change the OpenAPI document. Each is built once per app, never per request.
+
+
+def _unauthenticated(rid: str) -> JSONResponse:
+    """The 401 for a request without a known API key (says where the key goes)."""
+    return _error(
+        401,
+        "UNAUTHENTICATED",
+        f"missing or unknown API key (send it as {API_KEY_HEADER} or Authorization: Bearer)",
+        rid,
+        headers={"WWW-Authenticate": "Bearer"},
+    )
+
+
+def _add_request_context(app: FastAPI, metrics: Metrics, api_keys: list[bytes]) -> None:
+    """Install the middleware every request passes: request id, API key check, log line, metrics."""
 
     @app.middleware("http")
     async def request_context(request: Request, call_next):
@@ -280,13 +305,7 @@ def create_app(core: ScoringCore) -> FastAPI:
                 and not key_ok(api_keys, headers.get(API_KEY_HEADER), headers.get("authorization"))
             ):
                 request.state.error = "missing or unknown API key"
-                response = _error(
-                    401,
-                    "UNAUTHENTICATED",
-                    f"missing or unknown API key (send it as {API_KEY_HEADER} or Authorization: Bearer)",
-                    rid,
-                    headers={"WWW-Authenticate": "Bearer"},
-                )
+                response = _unauthenticated(rid)
             else:
                 response = await call_next(request)
         except Exception as exc:  # noqa: BLE001 - answered, logged and counted like any other error
@@ -310,53 +329,86 @@ def create_app(core: ScoringCore) -> FastAPI:
             )
         return response
 
-    def decode(body: bytes) -> tuple[Any, list[Any]]:
-        """Body bytes -> (JSON payload, prepared segments); InputError when anything is wrong."""
-        try:
-            payload = _load_json(body)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise InputError.one("body", f"not valid JSON: {exc}", "json_invalid") from None
-        return payload, core.prepare_request(payload)
+
+def _decode(core: ScoringCore, body: bytes) -> tuple[Any, list[Any]]:
+    """Body bytes -> (JSON payload, prepared segments); InputError when anything is wrong."""
+    try:
+        payload = _load_json(body)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise InputError.one("body", f"not valid JSON: {exc}", "json_invalid") from None
+    return payload, core.prepare_request(payload)
+
+
+def _score_responses(schemas: Schemas) -> dict[int | str, dict[str, Any]]:
+    """The error answers of POST /score, as the OpenAPI document lists them."""
+    return {
+        413: {"model": schemas.ErrorInfo, "description": "payload larger than max_payload_bytes"},
+        415: {"model": schemas.ErrorInfo, "description": "Content-Type is not application/json"},
+        422: {
+            "model": schemas.ErrorInfo,
+            "description": "invalid input: `detail` names each field and reason",
+        },
+        503: {"model": schemas.ErrorInfo, "description": "queue full (Retry-After) or draining"},
+        504: {
+            "model": schemas.ErrorInfo,
+            "description": "deadline (X-Request-Timeout) passed in the queue",
+        },
+    }
+
+
+def _score_openapi_extra(schemas: Schemas) -> dict[str, Any]:
+    """The hand-read /score body and its headers, which FastAPI cannot see, for the OpenAPI document."""
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": schemas.request_schema()}},
+        },
+        "parameters": [
+            {
+                "name": "X-Request-Timeout",
+                "in": "header",
+                "required": False,
+                "schema": {"type": "number", "exclusiveMinimum": 0, "maximum": MAX_TIMEOUT_S},
+                "description": "seconds the request may wait in the queue (default: default_deadline_ms)",
+            },
+            {
+                "name": "X-Request-Id",
+                "in": "header",
+                "required": False,
+                "schema": {"type": "string"},
+                "description": "echoed back and logged; generated when absent",
+            },
+        ],
+    }
+
+
+def _service_error_response(
+    exc: ServiceError, core: ScoringCore, rid: str, retry_after: dict[str, str]
+) -> JSONResponse:
+    """One row of service.errors' table -> its HTTP answer (counted when it is a rejection)."""
+    if exc.rejected_reason is not None:
+        core.metrics.rejected_requests.labels(exc.rejected_reason).inc()
+    headers = None
+    if exc.retry_after_s is not None:
+        headers = {"Retry-After": str(max(1, math.ceil(exc.retry_after_s)))}
+    elif exc.retry_hint:
+        headers = retry_after
+    return _error(exc.http_status, exc.code, str(exc), rid, headers=headers, detail=exc.detail)
+
+
+def _add_score_route(app: FastAPI, core: ScoringCore) -> None:
+    """POST /score: read, parse and validate the body, queue its segments, answer their results."""
+    schemas = core.schemas
+    # parsing large bodies: its own threads (not the model's, not asyncio's default executor)
+    decode_pool = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="riskscreen-decode")
+    retry_after = {"Retry-After": str(core.cfg.retry_after_s)}
 
     @app.post(
         "/score",
         summary="Score one segment or a list of segments",
         response_model=schemas.Result | list[schemas.Result],
-        responses={
-            413: {"model": schemas.ErrorInfo, "description": "payload larger than max_payload_bytes"},
-            415: {"model": schemas.ErrorInfo, "description": "Content-Type is not application/json"},
-            422: {
-                "model": schemas.ErrorInfo,
-                "description": "invalid input: `detail` names each field and reason",
-            },
-            503: {"model": schemas.ErrorInfo, "description": "queue full (Retry-After) or draining"},
-            504: {
-                "model": schemas.ErrorInfo,
-                "description": "deadline (X-Request-Timeout) passed in the queue",
-            },
-        },
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {"application/json": {"schema": schemas.request_schema()}},
-            },
-            "parameters": [
-                {
-                    "name": "X-Request-Timeout",
-                    "in": "header",
-                    "required": False,
-                    "schema": {"type": "number", "exclusiveMinimum": 0, "maximum": MAX_TIMEOUT_S},
-                    "description": "seconds the request may wait in the queue (default: default_deadline_ms)",
-                },
-                {
-                    "name": "X-Request-Id",
-                    "in": "header",
-                    "required": False,
-                    "schema": {"type": "string"},
-                    "description": "echoed back and logged; generated when absent",
-                },
-            ],
-        },
+        responses=_score_responses(schemas),
+        openapi_extra=_score_openapi_extra(schemas),
     )
     async def score(request: Request) -> Response:
         rid = request.state.request_id
@@ -365,10 +417,10 @@ def create_app(core: ScoringCore) -> FastAPI:
             body = await _read_body(request, core.cfg.max_payload_bytes)
             timeout = _timeout_s(request)
             if len(body) <= OFF_LOOP_BODY_BYTES:
-                payload, prepared = decode(body)
+                payload, prepared = _decode(core, body)
             else:  # a large body is parsed beside the event loop: health probes do not wait for it
                 loop = asyncio.get_running_loop()
-                payload, prepared = await loop.run_in_executor(decode_pool, decode, body)
+                payload, prepared = await loop.run_in_executor(decode_pool, _decode, core, body)
             request.state.segments = len(prepared)
             if await client_disconnected(request):
                 raise ClientGone("the client disconnected before its segments were queued")
@@ -380,18 +432,15 @@ def create_app(core: ScoringCore) -> FastAPI:
             return Response(status_code=CLIENT_CLOSED)  # nobody reads it; logged and counted as 499
         except ServiceError as exc:  # one row of service.errors' table
             request.state.error = str(exc)
-            if exc.rejected_reason is not None:
-                core.metrics.rejected_requests.labels(exc.rejected_reason).inc()
-            headers = None
-            if exc.retry_after_s is not None:
-                headers = {"Retry-After": str(max(1, math.ceil(exc.retry_after_s)))}
-            elif exc.retry_hint:
-                headers = retry_after
-            return _error(exc.http_status, exc.code, str(exc), rid, headers=headers, detail=exc.detail)
+            return _service_error_response(exc, core, rid, retry_after)
         results = [core.result_json(s) for s in scored]
         return Response(
             dump_json(results if isinstance(payload, list) else results[0]), media_type="application/json"
         )
+
+
+def _add_health_routes(app: FastAPI, core: ScoringCore) -> None:
+    """Liveness and readiness probes (readiness also reports the sink's state, never its secrets)."""
 
     @app.get("/v2/health/live", summary="Liveness: the process serves requests")
     async def live() -> dict[str, bool]:
@@ -411,6 +460,11 @@ def create_app(core: ScoringCore) -> FastAPI:
             body["sink"] = {k: v for k, v in status.items() if k not in SINK_PRIVATE}
         return JSONResponse(body, status_code=200 if ok else 503)
 
+
+def _add_info_routes(app: FastAPI, core: ScoringCore) -> None:
+    """GET /metrics (Prometheus) and GET /v1/model (what is served, with its input limits)."""
+    metrics = core.metrics
+
     @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
     async def prometheus() -> Response:
         metrics.queue_depth.set(core.batcher.depth)
@@ -420,14 +474,18 @@ def create_app(core: ScoringCore) -> FastAPI:
     async def model() -> dict[str, Any]:
         return core.model_info()
 
-    # -- Open Inference Protocol (v2) metadata and readiness ---------------------------------
-    runtime = core.runtime
 
-    def _unknown_model(name: str) -> JSONResponse:
-        return JSONResponse(
-            {"error": f"unknown model {name!r}; this server serves {runtime.name!r}", "code": "NOT_FOUND"},
-            status_code=404,
-        )
+def _unknown_model(runtime: ModelRuntime, name: str) -> JSONResponse:
+    """The 404 for an Open Inference Protocol call naming a model this server does not serve."""
+    return JSONResponse(
+        {"error": f"unknown model {name!r}; this server serves {runtime.name!r}", "code": "NOT_FOUND"},
+        status_code=404,
+    )
+
+
+def _add_inference_protocol_routes(app: FastAPI, core: ScoringCore) -> None:
+    """Open Inference Protocol (v2) server and model metadata, and model readiness."""
+    runtime = core.runtime
 
     @app.get("/v2", summary="Server metadata (Open Inference Protocol)")
     async def server_metadata() -> dict[str, Any]:
@@ -436,7 +494,7 @@ def create_app(core: ScoringCore) -> FastAPI:
     @app.get("/v2/models/{name}", summary="Model metadata (Open Inference Protocol): its tensors")
     async def model_metadata(name: str) -> Response:
         if name != runtime.name:
-            return _unknown_model(name)
+            return _unknown_model(runtime, name)
         return JSONResponse(
             {
                 "name": runtime.name,
@@ -454,11 +512,13 @@ def create_app(core: ScoringCore) -> FastAPI:
     )
     async def model_ready(name: str) -> Response:
         if name != runtime.name:
-            return _unknown_model(name)
+            return _unknown_model(runtime, name)
         ok = core.ready and not core.draining
         return JSONResponse({"name": name, "ready": ok}, status_code=200 if ok else 503)
 
-    # -- /docs without a CDN ----------------------------------------------------------------------
+
+def _add_docs(app: FastAPI) -> None:
+    """/docs from the installed swagger-ui-bundle (no CDN), or a plain page pointing at the schema."""
     if SWAGGER_ASSETS is not None:
         app.mount("/docs/assets", StaticFiles(directory=SWAGGER_ASSETS), name="swagger-assets")
 
@@ -478,6 +538,10 @@ def create_app(core: ScoringCore) -> FastAPI:
             swagger_favicon_url="/docs/assets/favicon-32x32.png",
         )
 
+
+def _openapi_with_segment_models(app: FastAPI, schemas: Schemas) -> Callable[[], dict[str, Any]]:
+    """The app's `openapi` method: FastAPI's document plus the models the hand-read body refers to."""
+
     def openapi() -> dict[str, Any]:
         """FastAPI's schema plus the Segment models, which the hand-read /score body refers to."""
         if app.openapi_schema:
@@ -493,6 +557,4 @@ def create_app(core: ScoringCore) -> FastAPI:
         app.openapi_schema = doc
         return doc
 
-    app.openapi = openapi
-    app.add_middleware(_KeepRawReceive)  # added last = outermost
-    return app
+    return openapi
