@@ -84,8 +84,42 @@ class Schemas:
 
 def build_schemas(limits: InputLimits) -> Schemas:
     """The request/response classes for `limits` (see module docstring for why per server)."""
+    Agent = _agent_model(limits)
+    Polyline = _polyline_model(limits)
+    Map = _map_model(limits, Polyline)
+    Segment = _segment_model(limits, Agent, Map)
+    Trajectory, AgentResult, Result = _result_models()
+    return Schemas(
+        limits=limits,
+        Agent=Agent,
+        Polyline=Polyline,
+        Map=Map,
+        Segment=Segment,
+        AgentResult=AgentResult,
+        Trajectory=Trajectory,
+        Result=Result,
+        ErrorInfo=_error_model(),
+        segment_list=TypeAdapter(
+            Annotated[list[Segment], Field(min_length=1, max_length=limits.max_segments_per_request)]
+        ),
+        segment_one=TypeAdapter(Segment),
+    )
+
+
+# The builders below define their classes in their own bodies: pydantic resolves the (string, see
+# `from __future__ import annotations`) field annotations in the defining function's locals, so
+# the types a class names (Coord, Agent, Map, ...) are locals or parameters there.
+
+
+def _coordinate(limits: InputLimits) -> Any:
+    """A finite float within +-max_coordinate_m (positions and map points)."""
     c = limits.max_coordinate_m
-    Coord = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-c, le=c)]
+    return Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-c, le=c)]
+
+
+def _agent_model(limits: InputLimits) -> type[BaseModel]:
+    """The Agent class: parallel history arrays of at most `limits.history` frames."""
+    Coord = _coordinate(limits)
     Speed = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_SPEED_MS, le=MAX_SPEED_MS)]
     Angle = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-1e3, le=1e3)]
     history = Field(min_length=1, max_length=limits.history)
@@ -129,6 +163,13 @@ def build_schemas(limits: InputLimits) -> Schemas:
                 raise ValueError("valid: the agent has no observed frame")
             return self
 
+    return Agent
+
+
+def _polyline_model(limits: InputLimits) -> type[BaseModel]:
+    """The Polyline class: a known map type and 2..max_points_per_polyline points."""
+    Coord = _coordinate(limits)
+
     class Polyline(BaseModel):
         model_config = ConfigDict(extra="forbid")
 
@@ -144,10 +185,22 @@ def build_schemas(limits: InputLimits) -> Schemas:
                 )
             return v
 
+    return Polyline
+
+
+def _map_model(limits: InputLimits, Polyline: type[BaseModel]) -> type[BaseModel]:
+    """The Map class: at most max_polylines polylines sent with a segment."""
+
     class Map(BaseModel):
         model_config = ConfigDict(extra="forbid")
 
         polylines: list[Polyline] = Field(default_factory=list, max_length=limits.max_polylines)
+
+    return Map
+
+
+def _segment_model(limits: InputLimits, Agent: type[BaseModel], Map: type[BaseModel]) -> type[BaseModel]:
+    """The Segment class: the model's dt, 1..max_agents distinct agents of equal length, one map source."""
 
     class Segment(BaseModel):
         """A short multi-agent history in the recording's own coordinates (m, m/s, rad)."""
@@ -198,6 +251,12 @@ def build_schemas(limits: InputLimits) -> Schemas:
                 raise ValueError("give either map or map_id, not both")
             return self
 
+    return Segment
+
+
+def _result_models() -> tuple[type[BaseModel], type[BaseModel], type[BaseModel]]:
+    """(Trajectory, AgentResult, Result): the documented shape of a /score answer."""
+
     class Trajectory(BaseModel):
         probability: float
         points: list[tuple[float, float]]
@@ -227,27 +286,19 @@ def build_schemas(limits: InputLimits) -> Schemas:
         queue_ms: float
         compute_ms: float
 
+    return Trajectory, AgentResult, Result
+
+
+def _error_model() -> type[BaseModel]:
+    """The ErrorInfo class: the body of every error answer."""
+
     class ErrorInfo(BaseModel):
         error: str = Field(description="what went wrong, naming the field for invalid input")
         code: str
         detail: list[dict[str, Any]] | None = None
         request_id: str | None = None
 
-    return Schemas(
-        limits=limits,
-        Agent=Agent,
-        Polyline=Polyline,
-        Map=Map,
-        Segment=Segment,
-        AgentResult=AgentResult,
-        Trajectory=Trajectory,
-        Result=Result,
-        ErrorInfo=ErrorInfo,
-        segment_list=TypeAdapter(
-            Annotated[list[Segment], Field(min_length=1, max_length=limits.max_segments_per_request)]
-        ),
-        segment_one=TypeAdapter(Segment),
-    )
+    return ErrorInfo
 
 
 def error_list(exc: Any) -> list[dict[str, Any]]:
