@@ -341,121 +341,20 @@ class SegmentError(ValueError):
 def validate_segment(segment: Segment, cfg: FeatureConfig) -> ValidatedSegment:
     """Check a segment and return a normalised copy (float64/bool arrays, canonical agent types,
     histories shorter than H left-padded as unobserved), typed ValidatedSegment so that
-    `build_features` does not check it again. Raises SegmentError (a ValueError) naming the field."""
+    `build_features` does not check it again. Raises SegmentError (a ValueError) naming the field.
+
+    The checks run in a fixed order (id, dt, agents, sizes, valid, history arrays, polylines) and
+    the first failing one is reported; the helpers below keep that order."""
     sid = getattr(segment, "id", "?")
-
-    def fail(field: str, why: str) -> SegmentError:
-        return SegmentError(sid, field, why)
-
     if not isinstance(segment.id, str) or not segment.id:
-        raise fail("id", "must be a non-empty string")
-    try:
-        dt = float(segment.dt)
-    except (TypeError, ValueError):
-        raise fail("dt", f"must be a number, got {segment.dt!r}") from None
-    if not math.isfinite(dt) or abs(dt - cfg.dt) > cfg.dt_tolerance:
-        raise fail("dt", f"{dt} s differs from the model's sampling period {cfg.dt} s")
-    ids = [str(a) for a in segment.agent_ids]
+        raise SegmentError(sid, "id", "must be a non-empty string")
+    dt = _checked_dt(segment, cfg, sid)
+    ids, types = _checked_agents(segment, cfg, sid)
     n = len(ids)
-    if n > cfg.max_agents:
-        raise fail("agents", f"{n} agents exceed max_agents={cfg.max_agents}")
-    if len(set(ids)) != n:
-        dup = next(a for a in ids if ids.count(a) > 1)
-        raise fail("agent_ids", f"duplicate agent id {dup!r}")
-    if len(segment.agent_types) != n:
-        raise fail("agent_types", f"has {len(segment.agent_types)} entries for {n} agents")
-    types = []
-    for i, t in enumerate(segment.agent_types):
-        try:
-            types.append(normalise_agent_type(t))
-        except ValueError as exc:
-            raise fail(f"agents[{i}].type", str(exc)) from None
-
-    def vector(name: str) -> np.ndarray:
-        try:
-            v = np.asarray(getattr(segment, name), dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            raise fail(name, "must be numeric") from None
-        if v.shape != (n,):
-            raise fail(name, f"expected {n} values, got shape {v.shape}")
-        bad = np.flatnonzero(~np.isfinite(v) | (v <= 0))
-        if bad.size:
-            raise fail(f"agents[{bad[0]}].{name}", f"must be a positive finite number, got {v[bad[0]]}")
-        return v
-
-    length, width = vector("length"), vector("width")
-    raw_valid = np.asarray(segment.valid)
-    if n == 0 and raw_valid.size == 0:
-        raw_valid = np.zeros((0, cfg.history), dtype=bool)
-    if raw_valid.ndim != 2 or raw_valid.shape[0] != n:
-        raise fail("valid", f"expected shape ({n}, H), got {raw_valid.shape}")
-    h_in = raw_valid.shape[1] if n else cfg.history
-    if not 1 <= h_in <= cfg.history:
-        raise fail("valid", f"{h_in} history frames; the model takes 1..{cfg.history}")
-    pad = cfg.history - h_in
-    valid = np.zeros((n, cfg.history), dtype=bool)
-    valid[:, pad:] = raw_valid.astype(bool)
-    names = ("x", "y", "vx", "vy", "heading")
-    full = np.zeros((len(names), n, cfg.history))
-
-    def check_values(upto: int) -> None:
-        # the first non-finite / out-of-range observed value of the first `upto` arrays, in the
-        # order (array, agent, frame) that a check array by array would meet it
-        bad = valid & ~np.isfinite(full[:upto])
-        bad[:2] |= valid & (np.abs(full[:min(2, upto)]) > cfg.max_coordinate_m)
-        if bad.any():
-            k, i, t = np.argwhere(bad)[0]
-            raise fail(f"agents[{i}].{names[k]}[{t - pad}]", f"invalid value {full[k, i, t]}")
-
-    for k, name in enumerate(names):
-        try:
-            a = np.asarray(getattr(segment, name), dtype=np.float64)
-        except (TypeError, ValueError):
-            check_values(k)  # an earlier array's bad value comes first
-            raise fail(name, "must be numeric") from None
-        if a.shape != (n, h_in) and not (n == 0 and a.size == 0):
-            check_values(k)
-            raise fail(name, f"expected shape ({n}, {h_in}) like valid, got {a.shape}")
-        if n:
-            full[k, :, pad:] = a
-    check_values(len(names))
-    cleaned = np.where(valid, full, 0.0)
-    arrays = {name: cleaned[k] for k, name in enumerate(names)}
-    no_obs = np.flatnonzero(~valid.any(axis=1))
-    if no_obs.size:
-        raise fail(f"agents[{no_obs[0]}].valid", "the agent has no observed history frame")
-    polylines: list[Polyline] = []
-
-    def check_coordinates() -> None:
-        # one array pass over all polylines checked so far; the loop only finds which one failed
-        if polylines and not _coordinates_ok(np.concatenate([pl.points for pl in polylines]), cfg):
-            j = next(j for j, pl in enumerate(polylines) if not _coordinates_ok(pl.points, cfg))
-            raise fail(f"polylines[{j}].points", "contains a non-finite or out-of-range coordinate")
-
-    for j, pl in enumerate(segment.polylines):
-        pts = pl.points
-        if (isinstance(pl.type, str) and pl.type in _POLYLINE_TYPE_SET and type(pts) is np.ndarray
-                and pts.dtype == _FLOAT64 and pts.ndim == 2 and pts.shape[1] == 2 and pts.shape[0] >= 2):
-            polylines.append(Polyline(pl.type, pts))  # already what the checks below would make of it
-            continue
-        if pl.type not in POLYLINE_TYPES:
-            check_coordinates()  # an earlier polyline's error comes first
-            raise fail(
-                f"polylines[{j}].type",
-                f"unknown type {pl.type!r}; expected one of {', '.join(POLYLINE_TYPES)}",
-            )
-        try:
-            pts = np.asarray(pl.points, dtype=np.float64)
-        except (TypeError, ValueError):
-            check_coordinates()
-            raise fail(f"polylines[{j}].points", "must be numeric [[x, y], ...]") from None
-        if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
-            check_coordinates()
-            raise fail(
-                f"polylines[{j}].points", f"expected at least 2 points of shape (P, 2), got {pts.shape}"
-            )
-        polylines.append(Polyline(pl.type, pts))
-    check_coordinates()
+    length, width = _positive_vector(segment, "length", n, sid), _positive_vector(segment, "width", n, sid)
+    valid, h_in = _padded_valid(segment, n, cfg, sid)
+    arrays = _history_arrays(segment, valid, h_in, cfg, sid)
+    polylines = _checked_polylines(segment, cfg, sid)
     return ValidatedSegment(
         id=segment.id,
         dt=dt,
@@ -467,6 +366,156 @@ def validate_segment(segment: Segment, cfg: FeatureConfig) -> ValidatedSegment:
         polylines=polylines,
         **arrays,
     )
+
+
+_HISTORY_NAMES = ("x", "y", "vx", "vy", "heading")
+"""The (N, H) history arrays of a segment, in the order validate_segment checks them."""
+
+
+def _checked_dt(segment: Segment, cfg: FeatureConfig, sid: Any) -> float:
+    """The segment's dt as a float; it must match the model's sampling period."""
+    try:
+        dt = float(segment.dt)
+    except (TypeError, ValueError):
+        raise SegmentError(sid, "dt", f"must be a number, got {segment.dt!r}") from None
+    if not math.isfinite(dt) or abs(dt - cfg.dt) > cfg.dt_tolerance:
+        raise SegmentError(sid, "dt", f"{dt} s differs from the model's sampling period {cfg.dt} s")
+    return dt
+
+
+def _checked_agents(segment: Segment, cfg: FeatureConfig, sid: Any) -> tuple[list[str], list[str]]:
+    """(agent ids as strings, canonical agent types): at most max_agents, ids distinct, one type each."""
+    ids = [str(a) for a in segment.agent_ids]
+    n = len(ids)
+    if n > cfg.max_agents:
+        raise SegmentError(sid, "agents", f"{n} agents exceed max_agents={cfg.max_agents}")
+    if len(set(ids)) != n:
+        dup = next(a for a in ids if ids.count(a) > 1)
+        raise SegmentError(sid, "agent_ids", f"duplicate agent id {dup!r}")
+    if len(segment.agent_types) != n:
+        raise SegmentError(sid, "agent_types", f"has {len(segment.agent_types)} entries for {n} agents")
+    types = []
+    for i, t in enumerate(segment.agent_types):
+        try:
+            types.append(normalise_agent_type(t))
+        except ValueError as exc:
+            raise SegmentError(sid, f"agents[{i}].type", str(exc)) from None
+    return ids, types
+
+
+def _positive_vector(segment: Segment, name: str, n: int, sid: Any) -> np.ndarray:
+    """The per-agent array `name` (length or width) as float64 (n,), every value positive and finite."""
+    try:
+        v = np.asarray(getattr(segment, name), dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise SegmentError(sid, name, "must be numeric") from None
+    if v.shape != (n,):
+        raise SegmentError(sid, name, f"expected {n} values, got shape {v.shape}")
+    bad = np.flatnonzero(~np.isfinite(v) | (v <= 0))
+    if bad.size:
+        why = f"must be a positive finite number, got {v[bad[0]]}"
+        raise SegmentError(sid, f"agents[{bad[0]}].{name}", why)
+    return v
+
+
+def _padded_valid(segment: Segment, n: int, cfg: FeatureConfig, sid: Any) -> tuple[np.ndarray, int]:
+    """(valid as bool (n, H), left-padded with unobserved frames; the frames sent, 1..H)."""
+    raw_valid = np.asarray(segment.valid)
+    if n == 0 and raw_valid.size == 0:
+        raw_valid = np.zeros((0, cfg.history), dtype=bool)
+    if raw_valid.ndim != 2 or raw_valid.shape[0] != n:
+        raise SegmentError(sid, "valid", f"expected shape ({n}, H), got {raw_valid.shape}")
+    h_in = raw_valid.shape[1] if n else cfg.history
+    if not 1 <= h_in <= cfg.history:
+        raise SegmentError(sid, "valid", f"{h_in} history frames; the model takes 1..{cfg.history}")
+    valid = np.zeros((n, cfg.history), dtype=bool)
+    valid[:, cfg.history - h_in :] = raw_valid.astype(bool)
+    return valid, h_in
+
+
+def _check_history_values(
+    values: np.ndarray, valid: np.ndarray, pad: int, cfg: FeatureConfig, sid: Any
+) -> None:
+    """Raise for the first non-finite / out-of-range observed value of `values` (the first history
+    arrays, (k, n, H)), in the order (array, agent, frame) that a check array by array would meet it."""
+    bad = valid & ~np.isfinite(values)
+    bad[:2] |= valid & (np.abs(values[:2]) > cfg.max_coordinate_m)
+    if bad.any():
+        k, i, t = np.argwhere(bad)[0]
+        field = f"agents[{i}].{_HISTORY_NAMES[k]}[{t - pad}]"
+        raise SegmentError(sid, field, f"invalid value {values[k, i, t]}")
+
+
+def _history_arrays(
+    segment: Segment, valid: np.ndarray, h_in: int, cfg: FeatureConfig, sid: Any
+) -> dict[str, np.ndarray]:
+    """The history arrays, float64 (n, H), left-padded like `valid` and zero where not observed;
+    an earlier array's bad value is reported before a later array's wrong type or shape."""
+    n, pad = valid.shape[0], cfg.history - h_in
+    full = np.zeros((len(_HISTORY_NAMES), n, cfg.history))
+    for k, name in enumerate(_HISTORY_NAMES):
+        try:
+            a = np.asarray(getattr(segment, name), dtype=np.float64)
+        except (TypeError, ValueError):
+            _check_history_values(full[:k], valid, pad, cfg, sid)  # an earlier array's bad value comes first
+            raise SegmentError(sid, name, "must be numeric") from None
+        if a.shape != (n, h_in) and not (n == 0 and a.size == 0):
+            _check_history_values(full[:k], valid, pad, cfg, sid)
+            raise SegmentError(sid, name, f"expected shape ({n}, {h_in}) like valid, got {a.shape}")
+        if n:
+            full[k, :, pad:] = a
+    _check_history_values(full, valid, pad, cfg, sid)
+    cleaned = np.where(valid, full, 0.0)
+    no_obs = np.flatnonzero(~valid.any(axis=1))
+    if no_obs.size:
+        raise SegmentError(sid, f"agents[{no_obs[0]}].valid", "the agent has no observed history frame")
+    return {name: cleaned[k] for k, name in enumerate(_HISTORY_NAMES)}
+
+
+def _check_polyline_coordinates(polylines: list[Polyline], cfg: FeatureConfig, sid: Any) -> None:
+    """Raise naming the first of `polylines` with a non-finite or out-of-range coordinate."""
+    # one array pass over all polylines checked so far; the loop only finds which one failed
+    if polylines and not _coordinates_ok(np.concatenate([pl.points for pl in polylines]), cfg):
+        j = next(j for j, pl in enumerate(polylines) if not _coordinates_ok(pl.points, cfg))
+        raise SegmentError(sid, f"polylines[{j}].points", "contains a non-finite or out-of-range coordinate")
+
+
+def _checked_polylines(segment: Segment, cfg: FeatureConfig, sid: Any) -> list[Polyline]:
+    """The segment's polylines with float64 (P, 2) points, P >= 2, known types, coordinates in range."""
+    polylines: list[Polyline] = []
+    for j, pl in enumerate(segment.polylines):
+        pts = pl.points
+        if (isinstance(pl.type, str) and pl.type in _POLYLINE_TYPE_SET and type(pts) is np.ndarray
+                and pts.dtype == _FLOAT64 and pts.ndim == 2 and pts.shape[1] == 2 and pts.shape[0] >= 2):
+            polylines.append(Polyline(pl.type, pts))  # already what the checks below would make of it
+            continue
+        polylines.append(_converted_polyline(pl, j, polylines, cfg, sid))
+    _check_polyline_coordinates(polylines, cfg, sid)
+    return polylines
+
+
+def _converted_polyline(
+    pl: Polyline, j: int, earlier: list[Polyline], cfg: FeatureConfig, sid: Any
+) -> Polyline:
+    """Polyline `j` checked and converted to float64 points; an error in an `earlier` one comes first."""
+    if pl.type not in POLYLINE_TYPES:
+        _check_polyline_coordinates(earlier, cfg, sid)
+        raise SegmentError(
+            sid,
+            f"polylines[{j}].type",
+            f"unknown type {pl.type!r}; expected one of {', '.join(POLYLINE_TYPES)}",
+        )
+    try:
+        pts = np.asarray(pl.points, dtype=np.float64)
+    except (TypeError, ValueError):
+        _check_polyline_coordinates(earlier, cfg, sid)
+        raise SegmentError(sid, f"polylines[{j}].points", "must be numeric [[x, y], ...]") from None
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
+        _check_polyline_coordinates(earlier, cfg, sid)
+        raise SegmentError(
+            sid, f"polylines[{j}].points", f"expected at least 2 points of shape (P, 2), got {pts.shape}"
+        )
+    return Polyline(pl.type, pts)
 
 
 # --------------------------------------------------------------------------------------------
