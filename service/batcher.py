@@ -307,23 +307,9 @@ class Batcher:
             batch = await self._collect()
             if batch is None:
                 return
-            now = time.perf_counter()
-            live = []
-            for job in batch:
-                self._depth -= 1
-                if job.state == QUEUED and now < job.deadline:
-                    job.state = RUNNING
-                    job.queue_s = now - job.enqueued
-                    live.append(job)
-                elif job.state == QUEUED:  # expired before anyone waited on it
-                    job.state = DONE
-                    self.metrics.rejections.labels("deadline").inc()
-                    job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
-            self.metrics.queue_depth.set(self._depth)
+            live = self._begin_batch(batch)
             if not live:
                 continue
-            for job in live:
-                self.metrics.queue_seconds.observe(job.queue_s)
             segments = [job.segment for job in live]
             t0 = time.perf_counter()
             self._computing = live
@@ -335,29 +321,62 @@ class Batcher:
             except Exception:  # noqa: BLE001 - every job must still get an answer
                 log.exception("model call failed for a batch of %d segments", len(live))
                 results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
-            self._last_done = time.perf_counter()
-            compute_s = self._last_done - t0
-            self._computing = []
-            self.batches_run += 1
-            self.segments_computed += len(live)
-            self.wait_estimate.observe(len(live), compute_s)
-            self.metrics.compute_seconds.observe(compute_s)
-            self.metrics.batch_segments.observe(len(live))
-            real = sum(j.agents for j in live)
-            self.metrics.batch_agents.observe(real)
-            rows = self.policy.batch_rows(len(live)) * max(j.bucket for j in live)
-            self.metrics.batch_agent_rows.labels("real").inc(real)
-            self.metrics.batch_agent_rows.labels("padding").inc(rows - real)
-            self.metrics.segments_scored.inc(len(live))
-            self.metrics.worker_segments.inc(len(live))
-            for job, res in zip(live, results, strict=True):
+            compute_s = self._end_compute(t0)
+            self._record_batch(live, compute_s)
+            self._answer(live, results, error, compute_s)
+
+    def _begin_batch(self, batch: list[Job]) -> list[Job]:
+        """Take `batch` off the queue: the jobs still wanted and in time (RUNNING, returned), the
+        expired ones answered DeadlineExceeded, the abandoned ones dropped."""
+        now = time.perf_counter()
+        live = []
+        for job in batch:
+            self._depth -= 1
+            if job.state == QUEUED and now < job.deadline:
+                job.state = RUNNING
+                job.queue_s = now - job.enqueued
+                live.append(job)
+            elif job.state == QUEUED:  # expired before anyone waited on it
                 job.state = DONE
-                job.compute_s = compute_s
-                if job.future.done():
-                    continue
-                if error is not None:
-                    job.future.set_exception(error)
-                elif isinstance(res, Exception):  # this segment alone failed
-                    job.future.set_exception(ComputeFailed(f"scoring failed: {res}"))
-                else:
-                    job.future.set_result(res)
+                self.metrics.rejections.labels("deadline").inc()
+                job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
+        self.metrics.queue_depth.set(self._depth)
+        for job in live:
+            self.metrics.queue_seconds.observe(job.queue_s)
+        return live
+
+    def _end_compute(self, t0: float) -> float:
+        """Seconds the model call started at `t0` took; the model is idle again from now on."""
+        self._last_done = time.perf_counter()
+        compute_s = self._last_done - t0
+        self._computing = []
+        return compute_s
+
+    def _record_batch(self, live: list[Job], compute_s: float) -> None:
+        """Counters, the wait estimate and the batch metrics (real and padded agent rows) of one call."""
+        self.batches_run += 1
+        self.segments_computed += len(live)
+        self.wait_estimate.observe(len(live), compute_s)
+        self.metrics.compute_seconds.observe(compute_s)
+        self.metrics.batch_segments.observe(len(live))
+        real = sum(j.agents for j in live)
+        self.metrics.batch_agents.observe(real)
+        rows = self.policy.batch_rows(len(live)) * max(j.bucket for j in live)
+        self.metrics.batch_agent_rows.labels("real").inc(real)
+        self.metrics.batch_agent_rows.labels("padding").inc(rows - real)
+        self.metrics.segments_scored.inc(len(live))
+        self.metrics.worker_segments.inc(len(live))
+
+    def _answer(self, live: list[Job], results: list[Any], error: Exception | None, compute_s: float) -> None:
+        """Resolve every computed job's future: the whole call's error, its own error, or its result."""
+        for job, res in zip(live, results, strict=True):
+            job.state = DONE
+            job.compute_s = compute_s
+            if job.future.done():
+                continue
+            if error is not None:
+                job.future.set_exception(error)
+            elif isinstance(res, Exception):  # this segment alone failed
+                job.future.set_exception(ComputeFailed(f"scoring failed: {res}"))
+            else:
+                job.future.set_result(res)
