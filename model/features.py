@@ -344,7 +344,9 @@ def validate_segment(segment: Segment, cfg: FeatureConfig) -> ValidatedSegment:
     `build_features` does not check it again. Raises SegmentError (a ValueError) naming the field.
 
     The checks run in a fixed order (id, dt, agents, sizes, valid, history arrays, polylines) and
-    the first failing one is reported; the helpers below keep that order."""
+    the first failing one is reported; the helpers below keep that order. Two other validators
+    enforce at least these rules and make ValidatedSegments too, so a new rule goes into them as
+    well: `service.validate` (requests) and `training.cache.windows_pass_validation` (shards)."""
     sid = getattr(segment, "id", "?")
     if not isinstance(segment.id, str) or not segment.id:
         raise SegmentError(sid, "id", "must be a non-empty string")
