@@ -302,24 +302,53 @@ def test_batch_order_groups_shapes_and_changes_no_score(tiny_model):
 @pytest.mark.parametrize("workers, batch, sizes", [(2, 4, [17, 17, 3, 0]), (2, 32, [300, 297, 137, 40, 1]),
                                                    (1, 32, [300, 137]), (4, 8, [1000, 9, 8])])
 def test_plan_parts_cuts_whole_batches_that_cover_every_window_once(workers, batch, sizes):
-    from training.screen import plan_parts
+    import itertools
 
+    from training.screen import batch_bounds, plan_parts
+
+    rng = np.random.default_rng(len(sizes))
     shards = [(f"s{k}.npz", n) for k, n in enumerate(sizes)]
     parts = plan_parts(shards, workers, batch)
     assert [p.windows for p in parts] == sorted((p.windows for p in parts), reverse=True)  # largest first
     for shard, n in shards:
+        counts = np.sort(rng.integers(1, 12, n))  # agent counts, in batching order
+        bounds = batch_bounds(counts, batch)
+        whole = {tuple(range(lo, hi)) for lo, hi in itertools.pairwise(bounds)}
         mine = [p for p in parts if p.shard == shard]
-        positions = [p.positions(batch, n) for p in mine]
-        assert [len(q) for q in positions] == [p.windows for p in mine]
+        assert sum(p.windows for p in mine) == n  # the progress bar's plan
+        positions = [p.positions(bounds) for p in mine]
         assert sorted(np.concatenate(positions).tolist()) == list(range(n))  # each window once
-        for q in positions:  # whole batches of the uncut shard, in order
-            starts = q[::batch]
-            assert (starts % batch == 0).all() and np.all(np.diff(q) > 0)
-            assert all(len(q[k:k + batch]) == min(batch, n - q[k]) for k in range(0, len(q), batch))
+        for q in positions:  # a part's windows, cut again as screen_windows cuts them: the shard's batches
+            again = batch_bounds(counts[q], batch)
+            assert all(tuple(q[lo:hi].tolist()) in whole for lo, hi in itertools.pairwise(again))
         if workers == 1:
             assert len(mine) == 1
     if workers > 1 and sum(sizes) >= 4 * workers * batch:
         assert len(parts) >= 2 * workers  # enough parts for the workers to finish together
+
+
+def test_batch_bounds_end_batches_where_the_agent_count_changes_once_half_full():
+    import itertools
+
+    from training.screen import batch_bounds
+
+    assert batch_bounds([1, 1, 1, 2, 2, 2, 2, 2, 3], 4).tolist() == [0, 3, 7, 9]
+    assert batch_bounds([5, 6, 7, 8], 4).tolist() == [0, 2, 4]  # a batch is cut early only once 2 (half) full
+    assert batch_bounds([], 32).tolist() == [0]
+    assert batch_bounds([3] * 70, 32).tolist() == [0, 32, 64, 70]  # one agent count: fixed batches
+    counts = np.sort(np.random.default_rng(0).integers(1, 18, 400))
+    bounds = batch_bounds(counts, 32)
+    sizes = np.diff(bounds)
+    assert sizes.max() <= 32 and sizes.sum() == 400
+    for lo, hi in itertools.pairwise(bounds):
+        changes = np.flatnonzero(np.diff(counts[lo:hi])) + 1  # where the count changes inside the batch
+        assert (changes < 16).all()  # only before the batch was half full
+
+    def padding(b):
+        return sum(int((hi - lo) * counts[lo:hi].max() - counts[lo:hi].sum())
+                   for lo, hi in itertools.pairwise(b))
+
+    assert padding(bounds) < padding(np.r_[np.arange(0, 400, 32), 400])  # fewer padded agent rows
 
 
 def test_arrow_columns_round_trip_without_pandas():

@@ -116,23 +116,25 @@ def build_cache_with_ray(
 
 
 class PrepareWindowsTask:
-    """Step 1 for one recording file: its shard (reused or built) and the kept window indices, in
-    batching order (`training.screen.shape_order`)."""
+    """Step 1 for one recording file: its shard (reused or built), the kept window indices in
+    batching order and their batch bounds (`training.screen.shard_batches`)."""
 
     def __init__(self, cache_dir: Path, feature_cfg, maps_dir=None, labels_table=None,
-                 keep_names: set[str] | None = None) -> None:
+                 keep_names: set[str] | None = None, batch_size: int = 32) -> None:
         resolve = lambda p: None if p is None else Path(p).resolve()  # noqa: E731
         self.args = (Path(cache_dir).resolve(), feature_cfg, resolve(maps_dir), resolve(labels_table))
         self.keep_names = None if keep_names is None else set(keep_names)
+        self.batch_size = batch_size
 
     def __call__(self, path: Path) -> dict[str, Any]:
-        from training.screen import batch_indices, keep_recordings, window_shards
+        from training.screen import keep_recordings, shard_batches, window_shards
 
         cache_dir, feature_cfg, maps_dir, labels = self.args
         [(shard, n)] = window_shards([path], cache_dir, feature_cfg, maps_dir=maps_dir, labels_table=labels,
                                      workers=1, progress=False)
-        indices = batch_indices(shard, keep_recordings(self.keep_names)).tolist()  # as screen_part batches
-        return {"rows": len(indices), "output": str(shard), "indices": indices}
+        indices, bounds = shard_batches(shard, self.batch_size, keep_recordings(self.keep_names))
+        return {"rows": len(indices), "output": str(shard), "indices": indices.tolist(),
+                "bounds": bounds.tolist()}  # screen_part's batches
 
 
 class ScreenActor:
@@ -187,22 +189,21 @@ class ScreenActor:
         return pa.concat_tables(tables)
 
 
-def _plan_blocks(prepared: list[tuple[int, str, list[int]]], batch_size: int, actors: int):
-    """Arrow blocks of window rows in file order, cut into the local path's batches (per file, as
-    `training.screen.screen_part` cuts them); a block holds whole batches, about one file's worth
-    (at least 4 blocks per actor when there are enough)."""
+def _plan_blocks(prepared: list[tuple[int, str, list[int], list[int]]], batch_size: int, actors: int):
+    """Arrow blocks of window rows in file order, cut into the local path's batches (per file, at
+    the bounds `training.screen.shard_batches` gave); a block holds whole batches, about one file's
+    worth (at least 4 blocks per actor when there are enough)."""
     import pyarrow as pa
 
-    rows = [(f, s, i) for f, s, idx in prepared for i in idx]
+    rows = [(f, s, i) for f, s, idx, _ in prepared for i in idx]
     if not rows:
         return []
     batch, batch_len, starts = [], [], []  # starts: the row where each batch begins
-    for _, _, idx in prepared:  # batches never cross files
-        for start in range(0, len(idx), batch_size):
-            size = min(batch_size, len(idx) - start)
+    for _, _, _, bounds in prepared:  # batches never cross files
+        for lo, hi in itertools.pairwise(bounds):
             starts.append(len(batch))
-            batch += [len(starts) - 1] * size
-            batch_len += [size] * size
+            batch += [len(starts) - 1] * (hi - lo)
+            batch_len += [hi - lo] * (hi - lo)
     n_batches = len(starts)
     per_file = len(rows) / max(1, len(prepared))
     per_block = max(1, min(round(per_file / batch_size), math.ceil(n_batches / (4 * max(1, actors)))))
@@ -298,7 +299,8 @@ def screen_with_ray(
             todo.append(f)
     if todo:
         connect(address, num_cpus)
-        task = PrepareWindowsTask(Path(cache_dir), model.feature_cfg, maps_dir, labels_table, keep_names)
+        task = PrepareWindowsTask(Path(cache_dir), model.feature_cfg, maps_dir, labels_table, keep_names,
+                                  cfg.batch_size)
         prepared = run_file_tasks(todo, task, max_retries=max_retries, desc="screen: windows",
                                   progress=progress)
         empty = screen_windows([], model, extra, cfg)
@@ -309,11 +311,11 @@ def screen_with_ray(
             if st.status == "failed":
                 continue
             fi = position[st.name]
-            shard, indices = st.output, st.extra.pop("indices")
+            shard, indices, bounds = st.output, st.extra.pop("indices"), st.extra.pop("bounds")
             st.output, st.extra = partition_path(st.name), {"shard": shard}
             (parts_dir / st.output).parent.mkdir(parents=True, exist_ok=True)
             pending[fi] = _Pending(st, len(indices))
-            plan.append((fi, shard, indices))
+            plan.append((fi, shard, indices, bounds))
         meta = {"stage": "screen-partition", "config_hash": manifest.config_hash}
 
         def finish(fi: int) -> None:

@@ -330,14 +330,36 @@ def keep_recordings(names: Iterable[str] | None) -> Callable[[str], bool] | None
     return lambda name: name in wanted or recording_file(name) in wanted
 
 
-def batch_indices(shard: str | Path, keep: Callable[[str], bool] | None = None) -> np.ndarray:
-    """Indices of the windows of `shard` that `keep(recording name)` keeps, in batching order
-    (`shape_order`), read from the shard's index arrays without building a window."""
+def batch_bounds(num_agents: Sequence[int], batch_size: int) -> np.ndarray:
+    """Where the batches of windows with these agent counts (in batching order) start, then the
+    end: a batch holds at most `batch_size` windows, and ends early where the agent count changes
+    once it holds half of that. So a batch seldom pads to a larger neighbour: on the bench's shards
+    2.1% of the agent rows computed are padding instead of 6.9%, for 55 calls instead of 45, and
+    onnxruntime takes 4-9% less time (three alternating runs). Cutting depends only on the windows
+    from a batch's start, so a run of whole batches cuts into the same batches again."""
+    counts = np.asarray(num_agents, dtype=np.int64)
+    half = max(1, batch_size // 2)
+    bounds, start = [0], 0
+    for i in range(1, len(counts)):
+        if i - start == batch_size or (i - start >= half and counts[i] != counts[i - 1]):
+            bounds.append(i)
+            start = i
+    if len(counts):
+        bounds.append(len(counts))
+    return np.asarray(bounds, dtype=np.int64)
+
+
+def shard_batches(shard: str | Path, batch_size: int, keep: Callable[[str], bool] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, bounds): the windows of `shard` that `keep(recording name)` keeps, in batching
+    order (`shape_order`), and their `batch_bounds`; read from the shard's index arrays without
+    building a window."""
     with np.load(shard, allow_pickle=False) as z:
         names = z["recording"].tolist()
         agents, polylines = z["num_agents"], z["poly_count"]
     kept = np.flatnonzero(np.array([keep is None or keep(r) for r in names], dtype=bool))
-    return kept[shape_order(agents[kept], polylines[kept])]
+    indices = kept[shape_order(agents[kept], polylines[kept])]
+    return indices, batch_bounds(agents[indices], batch_size)
 
 
 PARTS_PER_WORKER = 4
@@ -348,7 +370,7 @@ another finishes a large shard (one part of a shard costs one more read of its a
 @dataclasses.dataclass(frozen=True)
 class ShardPart:
     """Batches index, index + count, index + 2 count, ... of one shard (its windows in batching
-    order, `batch_indices`, cut every batch_size): one task of a screen worker. A part holds whole
+    order cut by `batch_bounds`, `shard_batches`): one task of a screen worker. A part holds whole
     batches of the shard, so the batches, and so the scores, do not depend on the cut; taking every
     count-th batch gives each part a like share of small and large windows (batching order sorts
     them by agent count)."""
@@ -356,12 +378,13 @@ class ShardPart:
     shard: str
     index: int
     count: int
-    windows: int  # planned (before any recording filter), for the progress bar
+    windows: int  # planned from the window count (batches of batch_size), for the progress bar
 
-    def positions(self, batch_size: int, n: int) -> np.ndarray:
-        """Positions, among the shard's `n` kept windows in batching order, of this part's windows."""
-        starts = range(self.index * batch_size, n, self.count * batch_size)
-        return np.array([p for s in starts for p in range(s, min(s + batch_size, n))], dtype=np.int64)
+    def positions(self, bounds: np.ndarray) -> np.ndarray:
+        """Positions, among the shard's windows in batching order, of this part's windows (its
+        batches of `bounds`, in order)."""
+        picked = zip(bounds[:-1][self.index :: self.count], bounds[1:][self.index :: self.count], strict=True)
+        return np.array([p for lo, hi in picked for p in range(lo, hi)], dtype=np.int64)
 
 
 def plan_parts(shards: Sequence[tuple[Path, int]], workers: int, batch_size: int) -> list[ShardPart]:
@@ -410,7 +433,9 @@ def screen_windows(windows: Iterable[Any], model: OnnxScreener, extra: dict[str,
     cfg = cfg or model.cfg
     extra = extra or {}
     cols = empty_columns(extra)
-    for batch in _batches(windows, cfg.batch_size):
+    windows = list(windows)
+    bounds = batch_bounds([w.num_agents for w in windows], cfg.batch_size)
+    for batch in (windows[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)):
         segs = [w.segment for w in batch]
         scored = model.score(segs)
         others = {name: m.score(segs) for name, m in extra.items()}
@@ -458,8 +483,8 @@ def screen_part(part: ShardPart) -> tuple[dict[str, np.ndarray], int]:
     job: ScreenJob = _WORKER["job"]
     model = _WORKER["model"]
     before = model.rejected
-    indices = batch_indices(part.shard, keep_recordings(job.keep))
-    indices = indices[part.positions(job.cfg.batch_size, len(indices))]
+    indices, bounds = shard_batches(part.shard, job.cfg.batch_size, keep_recordings(job.keep))
+    indices = indices[part.positions(bounds)]
     windows = load_shard(part.shard, indices, validate=model.feature_cfg)
     cols = screen_windows(windows, model, _WORKER["extra"], job.cfg)
     return cols, model.rejected - before
