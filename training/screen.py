@@ -114,7 +114,7 @@ class ScreenConfig:
 
     aggregation: str = "fused"  # one of AGGREGATIONS
     top_k_agents: int = 3  # agents averaged by the topk-mean aggregation
-    batch_size: int = 32  # windows per onnxruntime call
+    batch_size: int = 32  # most windows per onnxruntime call (`batch_bounds`)
     threads: int = 1  # onnxruntime intra-op threads (per worker process)
     workers: int = 1  # processes scoring shards in parallel
     conflicts: ConflictConfig = dataclasses.field(default_factory=ConflictConfig)

@@ -54,7 +54,8 @@ def screen_command(
                                     "per-step mode-weighted risk, max | mean | topk-mean (mean of the "
                                     "--top-k largest per-agent peaks)."),
     top_k: int = typer.Option(3, "--top-k", min=1, help="Agents averaged by --aggregation topk-mean."),
-    batch_size: int = typer.Option(32, "--batch-size", min=1, help="Windows per onnxruntime call."),
+    batch_size: int = typer.Option(32, "--batch-size", min=1, help="Most windows per onnxruntime call (a "
+                                   "batch also ends where the agent count changes once it is half full)."),
     no_attn_model: Path | None = typer.Option(None, "--no-attn-model", help="The w/o-cross-attention "
                                               "model, scored as one more method."),
     no_conflict_model: Path | None = typer.Option(None, "--no-conflict-model", help="The w/o-conflict-head "
