@@ -36,7 +36,7 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Collection, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -68,6 +68,11 @@ def file_fingerprint(path: str | Path | None) -> dict[str, Any] | None:
 def recording_file(name: str) -> str:
     """`"<scenario>/<stem>"` of a recording name (drops the `/case_<id>` of INTERPRET cases)."""
     return "/".join(name.split("/")[:2])
+
+
+def keeps_recording(wanted: Collection[str] | None, name: str) -> bool:
+    """Whether recording `name` is in `wanted`, by its name or its recording file (None keeps all)."""
+    return wanted is None or name in wanted or recording_file(name) in wanted
 
 
 def shard_path(cache_dir: str | Path, source: str | Path) -> Path:
@@ -328,9 +333,13 @@ def load_shard(path: str | Path, indices: Iterable[int] | None = None,
                validate: FeatureConfig | None = None) -> list[Window]:
     """All windows of one shard, or those at `indices` (in that order: a worker scoring part of a
     shard builds only its own windows); `validate`: see `arrays_to_windows`."""
+    return arrays_to_windows(read_shard_arrays(path), indices, validate)
+
+
+def read_shard_arrays(path: str | Path) -> dict[str, np.ndarray]:
+    """Every array of one shard but its meta (decompressed once; see the module docstring)."""
     with np.load(path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files if k != "meta"}
-    return arrays_to_windows(arrays, indices, validate)
+        return {k: z[k] for k in z.files if k != "meta"}
 
 
 def iter_windows(
@@ -342,10 +351,10 @@ def iter_windows(
     for path in sorted(Path(cache_dir).glob("*.npz")):
         if wanted is not None:
             names = read_shard_meta(path).get("recordings", [])
-            if not any(n in wanted or recording_file(n) in wanted for n in names):
+            if not any(keeps_recording(wanted, n) for n in names):
                 continue
         for win in load_shard(path):
-            if wanted is None or win.recording in wanted or recording_file(win.recording) in wanted:
+            if keeps_recording(wanted, win.recording):
                 yield win
 
 

@@ -121,12 +121,6 @@ def cache_recordings(cache_dir: str | Path) -> list[str]:
     return sorted(set(names))
 
 
-def _wanted(name: str, wanted: set[str] | None) -> bool:
-    from training.cache import recording_file
-
-    return wanted is None or name in wanted or recording_file(name) in wanted
-
-
 def load_windows(
     cache_dir: str | Path,
     recordings: Iterable[str] | None = None,
@@ -140,7 +134,7 @@ def load_windows(
     still sees every scenario); shards are read one at a time and only the drawn windows are kept,
     so memory follows the subset, not the cache.
     """
-    from training.cache import load_shard
+    from training.cache import keeps_recording, load_shard
 
     paths = sorted(Path(cache_dir).glob("*.npz"))
     wanted = None if recordings is None else set(recordings)
@@ -148,12 +142,9 @@ def load_windows(
     for p in paths:  # cheap pass: only the per-window name and agent-count arrays are read
         with np.load(p, allow_pickle=False) as z:
             names, counts = z["recording"], z["num_agents"]
-        keep_idx.append(
-            np.array(
-                [_wanted(str(n), wanted) and c >= min_agents for n, c in zip(names, counts, strict=True)],
-                dtype=bool,
-            )
-        )
+        kept = [keeps_recording(wanted, str(n)) and c >= min_agents
+                for n, c in zip(names, counts, strict=True)]
+        keep_idx.append(np.array(kept, dtype=bool))
     total = int(sum(k.sum() for k in keep_idx))
     if max_windows is not None and 0 < max_windows < total:
         chosen = np.zeros(total, dtype=bool)

@@ -127,12 +127,13 @@ class PrepareWindowsTask:
         self.batch_size = batch_size
 
     def __call__(self, path: Path) -> dict[str, Any]:
-        from training.screen import keep_recordings, shard_batches, window_shards
+        from training.screen import shard_batches, window_shards
 
         cache_dir, feature_cfg, maps_dir, labels = self.args
         [(shard, n)] = window_shards([path], cache_dir, feature_cfg, maps_dir=maps_dir, labels_table=labels,
                                      workers=1, progress=False)
-        indices, bounds = shard_batches(shard, self.batch_size, keep_recordings(self.keep_names))
+        with np.load(shard, allow_pickle=False) as z:  # reads only the arrays shard_batches asks for
+            indices, bounds = shard_batches(z, self.batch_size, self.keep_names)
         return {"rows": len(indices), "output": str(shard), "indices": indices.tolist(),
                 "bounds": bounds.tolist()}  # screen_part's batches
 

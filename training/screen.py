@@ -43,7 +43,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -320,16 +320,6 @@ def in_batch_order(windows: Sequence[Any]) -> list[Any]:
     return [windows[i] for i in order]
 
 
-def keep_recordings(names: Iterable[str] | None) -> Callable[[str], bool] | None:
-    """keep(recording name) for a set of recording names or recording files (None keeps all)."""
-    if names is None:
-        return None
-    from training.cache import recording_file
-
-    wanted = frozenset(names)
-    return lambda name: name in wanted or recording_file(name) in wanted
-
-
 def batch_bounds(num_agents: Sequence[int], batch_size: int) -> np.ndarray:
     """Where the batches of windows with these agent counts (in batching order) start, then the
     end: a batch holds at most `batch_size` windows, and ends early where the agent count changes
@@ -349,15 +339,17 @@ def batch_bounds(num_agents: Sequence[int], batch_size: int) -> np.ndarray:
     return np.asarray(bounds, dtype=np.int64)
 
 
-def shard_batches(shard: str | Path, batch_size: int, keep: Callable[[str], bool] | None = None
+def shard_batches(arrays: Mapping[str, np.ndarray], batch_size: int, wanted: Collection[str] | None = None
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """(indices, bounds): the windows of `shard` that `keep(recording name)` keeps, in batching
-    order (`shape_order`), and their `batch_bounds`; read from the shard's index arrays without
-    building a window."""
-    with np.load(shard, allow_pickle=False) as z:
-        names = z["recording"].tolist()
-        agents, polylines = z["num_agents"], z["poly_count"]
-    kept = np.flatnonzero(np.array([keep is None or keep(r) for r in names], dtype=bool))
+    """(indices, bounds): the windows of a shard (its arrays, or the open npz file: only the
+    recording, agent and polyline counts are read) whose recording is `wanted`
+    (`training.cache.keeps_recording`), in batching order (`shape_order`), and their
+    `batch_bounds`."""
+    from training.cache import keeps_recording
+
+    names = arrays["recording"].tolist()
+    agents, polylines = arrays["num_agents"], arrays["poly_count"]
+    kept = np.flatnonzero(np.array([keeps_recording(wanted, r) for r in names], dtype=bool))
     indices = kept[shape_order(agents[kept], polylines[kept])]
     return indices, batch_bounds(agents[indices], batch_size)
 
@@ -478,14 +470,14 @@ def _init_worker(job: ScreenJob) -> None:
 
 def screen_part(part: ShardPart) -> tuple[dict[str, np.ndarray], int]:
     """Rows of one shard part in a worker (after `_init_worker`), and how many windows it rejected."""
-    from training.cache import load_shard
+    from training.cache import arrays_to_windows, read_shard_arrays
 
     job: ScreenJob = _WORKER["job"]
     model = _WORKER["model"]
     before = model.rejected
-    indices, bounds = shard_batches(part.shard, job.cfg.batch_size, keep_recordings(job.keep))
-    indices = indices[part.positions(bounds)]
-    windows = load_shard(part.shard, indices, validate=model.feature_cfg)
+    arrays = read_shard_arrays(part.shard)  # once: the batch plan and the windows come from it
+    indices, bounds = shard_batches(arrays, job.cfg.batch_size, job.keep)
+    windows = arrays_to_windows(arrays, indices[part.positions(bounds)], validate=model.feature_cfg)
     cols = screen_windows(windows, model, _WORKER["extra"], job.cfg)
     return cols, model.rejected - before
 
@@ -545,7 +537,8 @@ class RankedWriter:
         self.out.parent.mkdir(parents=True, exist_ok=True)
         self.columns = [c for c in columns if c != "rank"]
         self.partial = self.out.with_name(f".{self.out.name}.{os.getpid()}.partial.parquet")
-        self._writer = pq.ParquetWriter(self.partial, _schema(self.columns))
+        self.schema = _schema(self.columns)
+        self._writer = pq.ParquetWriter(self.partial, self.schema)
         self.rows = 0
 
     def add(self, cols: dict[str, np.ndarray]) -> None:
@@ -554,9 +547,8 @@ class RankedWriter:
         n = len(cols["score"])
         if n == 0:
             return
-        schema = _schema(self.columns)
-        arrays = [arrow_column(cols[c], schema.field(c).type) for c in self.columns]
-        self._writer.write_table(pa.Table.from_arrays(arrays, schema=schema))
+        arrays = [arrow_column(cols[c], self.schema.field(c).type) for c in self.columns]
+        self._writer.write_table(pa.Table.from_arrays(arrays, schema=self.schema))
         self.rows += n
 
     def finish(self, meta: dict[str, Any]) -> Path:

@@ -81,7 +81,7 @@ def screen_command(
 ) -> None:
     """Rank windows by predicted risk (see SCREEN_HELP)."""
     from risk_labels.recordings import find_recording_files, recording_name
-    from training.cache import maps_missing_in_shards, recording_file, scenarios_without_map
+    from training.cache import keeps_recording, maps_missing_in_shards, scenarios_without_map
     from training.screen import (
         OnnxScreener,
         ScreenConfig,
@@ -116,10 +116,7 @@ def screen_command(
         raise fail(f"no recording files under {', '.join(map(str, paths))}")
     keep_names = _split_names(split, val_fraction, split_seed, files)
 
-    def keep(name: str) -> bool:
-        return keep_names is None or name in keep_names or recording_file(name) in keep_names
-
-    files = [f for f in files if keep(recording_name(f)[0])]
+    files = [f for f in files if keeps_recording(keep_names, recording_name(f)[0])]
     if not files:
         raise fail("no recording file under PATH is in the requested split")
     overlap = sorted({recording_name(f)[0] for f in files} & scorer.training_recordings)
