@@ -220,6 +220,20 @@ def set_metadata(proto, meta: dict[str, str]) -> None:
         entry.key, entry.value = METADATA_PREFIX + key, value
 
 
+CARD_FIELDS = frozenset({"name", "file", "sha256", "size_bytes", "created_utc", "version", "preset",
+                         "model_config", "feature_config", "training_data", "metrics", "onnx_opset",
+                         "inputs", "outputs"})
+"""The entries `write_model_card` makes from the file itself; every other card entry is carried over."""
+
+
+def card_extras(onnx_path: str | Path) -> dict[str, Any]:
+    """The carried-over entries of the model card beside `onnx_path` (none without a card)."""
+    card = Path(onnx_path).with_name(Path(onnx_path).stem + ".card.json")
+    if not card.is_file():
+        return {}
+    return {k: v for k, v in json.loads(card.read_text()).items() if k not in CARD_FIELDS}
+
+
 def update_metadata(onnx_path: str | Path, updates: dict[str, str], extra_card: dict[str, Any]) -> Path:
     """Add or change metadata keys of an exported file in place and rewrite its model card
     (the file's sha256 changes with its metadata)."""
@@ -234,13 +248,7 @@ def update_metadata(onnx_path: str | Path, updates: dict[str, str], extra_card: 
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     onnx.save(proto, str(tmp))
     os.replace(tmp, path)
-    card = path.with_name(path.stem + ".card.json")
-    old_extra = {}
-    if card.is_file():
-        known = {"name", "file", "sha256", "size_bytes", "created_utc", "version", "preset", "model_config",
-                 "feature_config", "training_data", "metrics", "onnx_opset", "inputs", "outputs"}
-        old_extra = {k: v for k, v in json.loads(card.read_text()).items() if k not in known}
-    write_model_card(path, meta, {**old_extra, **extra_card})
+    write_model_card(path, meta, {**card_extras(path), **extra_card})
     return path
 
 

@@ -67,9 +67,7 @@ class LegacyRiskPredictor(RiskPredictor):
         cfg = self.cfg
         B, N, H = agent_hist.shape[:3]
         q_tok, r_tok = self.to_q_traj(tok), self.to_f_risk(tok)
-        rh = self.risk_head
-        f_risk = torch.relu(rh.norm(rh.lin(r_tok).unsqueeze(-2) + self.future_embed_risk @ rh.lin.weight.t()))
-        risk = rh.out(f_risk).squeeze(-1)
+        risk, f_risk = self.risk_head(r_tok, self.future_embed_risk)
         q_traj = q_tok.unsqueeze(3) + self.future_embed_traj
         ca = self.cross_attn
         if ca is not None:
@@ -196,10 +194,27 @@ def _probe_cache_path(cfg: ModelConfig, points: int, graph: str) -> Path:
     return Path(tempfile.gettempdir()) / "riskscreen-onnx-probe" / f"{graph}-{h.hexdigest()[:20]}.onnx"
 
 
+def _find_product(gp_of, whole, ids, shape, u_ids):
+    """The first (probe initializer, A, transposed, left) with G = U @ A (left) or A @ U, or None."""
+    for g, gp in gp_of.items():
+        for a_name, (a_shape, a_start) in whole.items():
+            a_ids = ids[a_start:a_start + math.prod(a_shape)].reshape(a_shape)
+            for a_t in (False, True):
+                a_p = a_ids.T if a_t else a_ids
+                for left in (True, False):  # G = U @ A, or G = A @ U
+                    if left and (shape[1] != a_p.shape[0] or gp.shape != (shape[0], a_p.shape[1])):
+                        continue
+                    if not left and (a_p.shape[1] != shape[0] or gp.shape != (a_p.shape[0], shape[1])):
+                        continue
+                    if np.allclose(gp, u_ids @ a_p if left else a_p @ u_ids, rtol=1e-5, atol=0):
+                        return g, a_name, a_t, left
+    return None
+
+
 def _solve_products(flat, table, total, probe, src, report):
     """Fill unrecovered 2-D parameters U from probe initializers equal to U @ A or A @ U, with A a
     recovered 2-D parameter (or its transpose)."""
-    p_ops, p_slots, p_init = probe
+    _, p_slots, p_init = probe
     s_slots, s_init = src[1], src[2]
     ids = np.arange(total, dtype=np.float64) + _BASE
     whole = {name: (shape, start) for name, shape, start in table
@@ -207,47 +222,31 @@ def _solve_products(flat, table, total, probe, src, report):
     where = {}
     for key, name in p_slots.items():
         where.setdefault(name, key)
-    folded = [name for name, arr in p_init.items() if arr.dtype == np.float32 and arr.ndim == 2
-              and name in where and not _is_probe_ids(arr, total)]
+    gp_of = {name: arr.astype(np.float64) for name, arr in p_init.items() if arr.dtype == np.float32
+             and arr.ndim == 2 and name in where and not _is_probe_ids(arr, total)}
     for name, shape, start in table:
         size = math.prod(shape)
         if len(shape) != 2 or not np.isnan(flat[start:start + size]).all():
             continue
-        u_ids = ids[start:start + size].reshape(shape)
-        for g in folded:
-            gp = p_init[g].astype(np.float64)
-            for a_name, (a_shape, a_start) in whole.items():
-                a_ids = ids[a_start:a_start + math.prod(a_shape)].reshape(a_shape)
-                for a_t in (False, True):
-                    a_p = a_ids.T if a_t else a_ids
-                    for left in (True, False):  # G = U @ A, or G = A @ U
-                        if left and (shape[1] != a_p.shape[0] or gp.shape != (shape[0], a_p.shape[1])):
-                            continue
-                        if not left and (a_p.shape[1] != shape[0] or gp.shape != (a_p.shape[0], shape[1])):
-                            continue
-                        if not np.allclose(gp, u_ids @ a_p if left else a_p @ u_ids, rtol=1e-5, atol=0):
-                            continue
-                        a_val = flat[a_start:a_start + math.prod(a_shape)].reshape(a_shape)
-                        a_val = a_val.T if a_t else a_val
-                        g_val = s_init[s_slots[where[g]]].astype(np.float64)
-                        if left:
-                            u = np.linalg.lstsq(a_val.T, g_val.T, rcond=None)[0].T
-                        else:
-                            u = np.linalg.lstsq(a_val, g_val, rcond=None)[0]
-                        u32 = u.astype(np.float32).astype(np.float64)
-                        resid = np.abs((u32 @ a_val if left else a_val @ u32) - g_val).max()
-                        flat[start:start + size] = u32.ravel()
-                        form = f"{name} @ {a_name}{'^T' if a_t else ''}" if left else \
-                            f"{a_name}{'^T' if a_t else ''} @ {name}"
-                        report["solved"][name] = {"from": form, "cond": float(np.linalg.cond(a_val)),
-                                                  "max_residual": float(resid)}
-                        break
-                    if name in report["solved"]:
-                        break
-                if name in report["solved"]:
-                    break
-            if name in report["solved"]:
-                break
+        found = _find_product(gp_of, whole, ids, shape, ids[start:start + size].reshape(shape))
+        if found is None:
+            continue
+        g, a_name, a_t, left = found
+        a_shape, a_start = whole[a_name]
+        a_val = flat[a_start:a_start + math.prod(a_shape)].reshape(a_shape)
+        a_val = a_val.T if a_t else a_val
+        g_val = s_init[s_slots[where[g]]].astype(np.float64)
+        if left:
+            u = np.linalg.lstsq(a_val.T, g_val.T, rcond=None)[0].T
+        else:
+            u = np.linalg.lstsq(a_val, g_val, rcond=None)[0]
+        u32 = u.astype(np.float32).astype(np.float64)
+        resid = np.abs((u32 @ a_val if left else a_val @ u32) - g_val).max()
+        flat[start:start + size] = u32.ravel()
+        a_text = f"{a_name}{'^T' if a_t else ''}"
+        form = f"{name} @ {a_text}" if left else f"{a_text} @ {name}"
+        report["solved"][name] = {"from": form, "cond": float(np.linalg.cond(a_val)),
+                                  "max_residual": float(resid)}
 
 
 def _is_probe_ids(arr: np.ndarray, total: int) -> bool:
@@ -335,7 +334,7 @@ def reexport(model: RiskPredictor, src_path: Path, out: Path, *, card: bool = Tr
     import onnx
 
     from model.checksum import sha256_file
-    from model.export import METADATA_PREFIX, export_onnx, write_model_card
+    from model.export import METADATA_PREFIX, card_extras, export_onnx, write_model_card
 
     src = onnx.load(str(src_path))
     props, _, fcfg, _ = source_info(src)
@@ -349,13 +348,7 @@ def reexport(model: RiskPredictor, src_path: Path, out: Path, *, card: bool = Tr
     onnx.checker.check_model(proto)
     onnx.save(proto, str(out))
     if card:
-        extra = {}
-        src_card = src_path.with_name(src_path.stem + ".card.json")
-        if src_card.is_file():
-            known = {"name", "file", "sha256", "size_bytes", "created_utc", "version", "preset",
-                     "model_config", "feature_config", "training_data", "metrics", "onnx_opset", "inputs",
-                     "outputs"}
-            extra = {k: v for k, v in json.loads(src_card.read_text()).items() if k not in known}
+        extra = card_extras(src_path)
         extra["reexported_from"] = {"file": src_path.name, "sha256": sha256_file(src_path),
                                     "by": "tools/reexport_onnx.py (same weights, current graph)"}
         write_model_card(out, meta, extra)
