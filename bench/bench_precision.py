@@ -26,12 +26,9 @@ DEFAULT_DATA = ROOT.parent / "shared/data/interaction/recorded_trackfiles"
 
 
 def held_out_files(data: Path, training: set[str]) -> list[Path]:
-    from risk_labels.recordings import find_recording_files
+    from risk_labels.recordings import find_recording_files, recording_name
 
-    def name(f: Path) -> str:
-        return f"{f.parent.name}/{f.name.split('.')[0]}"
-
-    return [f for f in sorted(find_recording_files(data)) if name(f) not in training]
+    return [f for f in sorted(find_recording_files(data)) if recording_name(f)[0] not in training]
 
 
 def main() -> None:
