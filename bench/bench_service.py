@@ -616,10 +616,10 @@ def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: 
         for p in dict.fromkeys(w["protocol"] for w in workers):
             if (p, 1) in by and (p, 2) in by:
                 print(f"| {p} | {by[(p, 1)]:.1f} | {by[(p, 2)]:.1f} | {by[(p, 2)] / by[(p, 1)]:.2f} | |")
-    print_bars(rows, half, workers, workers_bar=1.7 if "tiny" in Path(args.model or "").name else 1.4)
+    print_bars(rows, half, workers, workers_bar=1.7 if "tiny" in Path(args.model).name else 1.4)
 
 
-def print_bars(rows: list[dict], half: list[dict], workers: list[dict], workers_bar: float = 1.7) -> None:
+def print_bars(rows: list[dict], half: list[dict], workers: list[dict], workers_bar: float) -> None:
     """Issue 13's bars against this run's figures (met / not met / not measured); `workers_bar`:
     the 1 -> 2 workers bar, 1.7x for the tiny test network and 1.4x for the bundled model."""
 

@@ -52,16 +52,17 @@ def main() -> None:
     sessions = {c: create_session(args.model, threads=c[1], inter_op_threads=1, optimization=c[0],
                                   session_config={"session.intra_op.allow_spinning": "0"}) for c in combos}
     names = [i.name for i in sessions[combos[0]].get_inputs()]
+    big, one = ([(n, {k: a[k] for k in names}) for n, a in feeds] for feeds in (big, one))  # filtered once
     times: dict[tuple, dict[str, list[float]]] = {c: {"32": [], "1": []} for c in combos}
     for s in sessions.values():  # warm-up: plan every shape once
         for _, a in big + one:
-            s.run(None, {n: a[n] for n in names})
+            s.run(None, a)
     for _ in range(args.repeats):
         for c, s in sessions.items():
             for key, feeds in (("32", big), ("1", one)):
                 t0 = time.perf_counter()
                 for _, a in feeds:
-                    s.run(None, {n: a[n] for n in names})
+                    s.run(None, a)
                 times[c][key].append(1000 * (time.perf_counter() - t0) / sum(n for n, _ in feeds))
     ref = {k: statistics.median(times[("all", 1)][k]) for k in ("32", "1")}
     print(f"{args.model.name}, {len(windows)} windows of {args.shard.name}; median of {args.repeats}")

@@ -495,14 +495,14 @@ class RiskPredictor(nn.Module):
         else:
             pre = pre + step
         hidden = self.traj_head[2](self.traj_head[1](pre))
-        out = self.traj_head[3]
+        last = self.traj_head[3]
         if cfg.cv_anchor:  # last observed velocity (agent frame) times future time, shared by all modes
             v = agent_hist[:, :, H - 1, 2:4]
             tf = torch.arange(1, cfg.future_steps + 1, dtype=v.dtype, device=v.device) * cfg.hist_dt
             cv = v.reshape(B, N, 1, 1, 2) * tf.reshape(1, 1, 1, -1, 1)  # [B, N, 1, F, 2]
-            traj = hidden @ out.weight.t() + (cv + out.bias)  # the bias joins the small anchor
+            traj = hidden @ last.weight.t() + (cv + last.bias)  # the bias joins the small anchor
         else:
-            traj = out(hidden)
+            traj = last(hidden)
 
         am = agent_mask.to(tok.dtype).unsqueeze(-1)  # [B, N, 1]
         per_agent = self.mode_head(tok).squeeze(-1)  # [B, N, K]
