@@ -339,9 +339,9 @@ def test_overload_refuses_at_once_instead_of_accepting_work_that_would_expire(mo
     try:
         real_score = handle.core.runtime.score
 
-        def slow_score(segments, top_k):  # 0.2 s per model call, whatever its size
-            time.sleep(0.2)
-            return real_score(segments, top_k)
+        def slow_score(segments, top_k):  # 0.2 s per model call, whatever its size or the machine's load
+            time.sleep(0.2)  # the burst's segments are alike: one is computed, so a call's time is its sleep
+            return real_score(segments[:1], top_k) * len(segments)
 
         handle.core.runtime.score = slow_score
         with HttpClient(handle.http_url) as c:
