@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 import time
 from typing import Any
+
+import orjson
 
 ACCESS_LOGGER = "riskscreen.service.access"
 
@@ -17,10 +18,10 @@ class JsonLineFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         msg = record.getMessage()
         try:
-            body = json.loads(msg)
+            body = orjson.loads(msg)
             if not isinstance(body, dict):
                 raise ValueError
-        except ValueError:
+        except ValueError:  # orjson.JSONDecodeError is a ValueError
             body = {"message": msg}
         line = {
             "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
@@ -31,7 +32,13 @@ class JsonLineFormatter(logging.Formatter):
         line.update(body)
         if record.exc_info:
             line["exception"] = self.formatException(record.exc_info)
-        return json.dumps(line, default=str)
+        return _json_text(line)
+
+
+def _json_text(value: dict[str, Any]) -> str:
+    """One compact JSON line (orjson: this runs for every request, on the event loop)."""
+    options = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS  # what json.dumps also accepted
+    return orjson.dumps(value, default=str, option=options).decode()
 
 
 def configure_logging(level: str = "info") -> None:
@@ -46,7 +53,7 @@ def configure_logging(level: str = "info") -> None:
 
 
 def log_event(event: str, **fields: Any) -> None:
-    logging.getLogger("riskscreen.service").info(json.dumps({"event": event, **fields}, default=str))
+    logging.getLogger("riskscreen.service").info(_json_text({"event": event, **fields}))
 
 
 def log_request(
@@ -70,4 +77,4 @@ def log_request(
     }
     if error:
         fields["error"] = error[:500]
-    logging.getLogger(ACCESS_LOGGER).info(json.dumps(fields))
+    logging.getLogger(ACCESS_LOGGER).info(_json_text(fields))
