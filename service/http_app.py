@@ -41,7 +41,6 @@ MAX_TIMEOUT_S = 3600.0
 MAX_JSON_DEPTH = 64
 """Deepest nesting of arrays/objects a /score body may have (a segment needs 7); checked on the
 bytes before parsing, so a deeply nested body never reaches a recursive parser."""
-DISCONNECT_POLL_S = 0.05
 OFF_LOOP_BODY_BYTES = 64 * 1024
 """/score bodies larger than this are parsed and validated in a worker thread, not on the loop."""
 CLIENT_CLOSED = 499  # nginx's "client closed request": logged and counted, never sent
@@ -87,8 +86,9 @@ class ClientGone(Exception):
 
 
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.S)
-_OPENERS = np.frombuffer(b"[{", np.uint8)
-_CLOSERS = np.frombuffer(b"]}", np.uint8)
+_BRACKET_STEP = np.zeros(256, np.int8)  # byte -> +1 opens an array/object, -1 closes one, 0 other
+_BRACKET_STEP[list(b"[{")] = 1
+_BRACKET_STEP[list(b"]}")] = -1
 
 
 def _outside_strings(body: bytes) -> bytes:
@@ -98,12 +98,9 @@ def _outside_strings(body: bytes) -> bytes:
 
 def json_nesting_depth(stripped: bytes) -> int:
     """Deepest array/object nesting of a JSON text (strings already emptied); vectorised."""
-    arr = np.frombuffer(stripped, np.uint8)
-    brackets = arr[np.isin(arr, np.concatenate([_OPENERS, _CLOSERS]))]
-    if brackets.size == 0:
-        return 0
-    steps = np.where(np.isin(brackets, _OPENERS), 1, -1).astype(np.int64)
-    return int(np.cumsum(steps).max())
+    steps = _BRACKET_STEP[np.frombuffer(stripped, np.uint8)]
+    steps = steps[steps != 0]
+    return max(0, int(np.cumsum(steps, dtype=np.int64).max())) if steps.size else 0
 
 
 def _count_parsed_keys(value: Any) -> int:
@@ -215,19 +212,23 @@ async def client_disconnected(request: Request) -> bool:
 
 async def _unless_disconnected(request: Request, work: Any) -> Any:
     """Await `work`, cancelling it (its queued segments are then never computed) if the client
-    disconnects meanwhile; ClientGone then."""
+    disconnects meanwhile; ClientGone then.
+
+    The body has been read, so the server's next ASGI message for this request can only be
+    `http.disconnect` (or its end of the response): one waiting `receive()` tells at once,
+    without polling the connection."""
     task = asyncio.ensure_future(work)
+    receive = request.scope.get(RAW_RECEIVE_KEY) or request.receive
+    watch = asyncio.ensure_future(receive())
     try:
-        while True:
-            done, _ = await asyncio.wait({task}, timeout=DISCONNECT_POLL_S)
-            if done:
-                return task.result()
-            if await client_disconnected(request):
-                task.cancel()
-                raise ClientGone("the client disconnected before its answer was ready")
+        done, _ = await asyncio.wait({task, watch}, return_when=asyncio.FIRST_COMPLETED)
+        if task not in done and watch.result().get("type") == "http.disconnect":
+            raise ClientGone("the client disconnected before its answer was ready")
+        return await task
     finally:
-        if not task.done():
-            task.cancel()
+        for pending in (watch, task):
+            if not pending.done():
+                pending.cancel()
 
 
 def dump_json(content: Any) -> bytes:
@@ -289,45 +290,76 @@ def _unauthenticated(rid: str) -> JSONResponse:
 
 def _add_request_context(app: FastAPI, metrics: Metrics, api_keys: list[bytes]) -> None:
     """Install the middleware every request passes: request id, API key check, log line, metrics."""
+    app.add_middleware(_RequestContext, metrics=metrics, api_keys=api_keys)
 
-    @app.middleware("http")
-    async def request_context(request: Request, call_next):
-        """Request id (from x-request-id or new), API key check, one JSON log line, request metrics."""
-        rid = request.headers.get(REQUEST_ID_HEADER) or uuid.uuid4().hex
-        request.state.request_id = rid
-        request.state.segments = 0
+
+_WANTED_HEADERS = frozenset({REQUEST_ID_HEADER.encode(), API_KEY_HEADER.encode(), b"authorization"})
+
+
+class _RequestContext:
+    """Request id (from x-request-id or new, echoed in the answer), API key check, and for /score
+    (and any unhandled error) the request metrics and one JSON log line.
+
+    A plain ASGI middleware: `@app.middleware("http")` would run every request's app through an
+    extra task and a pair of memory streams, CPU that the event loop (shared with the model
+    thread's GIL) pays per request. Route handlers read and write `request.state`, which is this
+    scope's "state" dict."""
+
+    def __init__(self, app: Any, metrics: Metrics, api_keys: list[bytes]) -> None:
+        self.app, self.metrics, self.api_keys = app, metrics, api_keys
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode(): v.decode("latin-1") for k, v in scope["headers"] if k in _WANTED_HEADERS}
+        rid = headers.get(REQUEST_ID_HEADER) or uuid.uuid4().hex
+        state = scope.setdefault("state", {})
+        state["request_id"], state["segments"] = rid, 0
+        rid_header = (REQUEST_ID_HEADER.encode(), rid.encode("latin-1"))
+        sent = {"status": 500, "started": False}
+
+        async def send_with_id(message: Any) -> None:
+            if message["type"] == "http.response.start":
+                sent["status"], sent["started"] = message["status"], True
+                kept = [h for h in message.get("headers", ()) if h[0].lower() != rid_header[0]]
+                message = {**message, "headers": [*kept, rid_header]}
+            await send(message)
+
+        path = scope["path"]
         t0 = time.perf_counter()
+        unhandled = False
         try:
-            headers = request.headers
             if (
-                api_keys
-                and request.url.path not in HTTP_EXEMPT
-                and not key_ok(api_keys, headers.get(API_KEY_HEADER), headers.get("authorization"))
+                self.api_keys
+                and path not in HTTP_EXEMPT
+                and not key_ok(self.api_keys, headers.get(API_KEY_HEADER), headers.get("authorization"))
             ):
-                request.state.error = "missing or unknown API key"
-                response = _unauthenticated(rid)
+                state["error"] = "missing or unknown API key"
+                await _unauthenticated(rid)(scope, receive, send_with_id)
             else:
-                response = await call_next(request)
+                await self.app(scope, receive, send_with_id)
         except Exception as exc:  # noqa: BLE001 - answered, logged and counted like any other error
-            log.exception("unhandled error in %s %s (request_id %s)", request.method, request.url.path, rid)
-            request.state.error = f"internal error ({type(exc).__name__})"
-            request.state.unhandled = True
-            response = _error(500, "INTERNAL", f"internal error; quote request id {rid}", rid)
-        elapsed = time.perf_counter() - t0
-        response.headers[REQUEST_ID_HEADER] = rid
-        if request.url.path == "/score" or getattr(request.state, "unhandled", False):
-            metrics.request_seconds.labels("http").observe(elapsed)
-            metrics.requests.labels("http", str(response.status_code)).inc()
+            log.exception("unhandled error in %s %s (request_id %s)", scope["method"], path, rid)
+            state["error"] = f"internal error ({type(exc).__name__})"
+            unhandled = True
+            if not sent["started"]:  # once the answer has begun, only the connection can end
+                await _error(500, "INTERNAL", f"internal error; quote request id {rid}", rid)(
+                    scope, receive, send_with_id
+                )
+        if path == "/score" or unhandled:
+            elapsed = time.perf_counter() - t0
+            self.metrics.request_seconds.labels("http").observe(elapsed)
+            self.metrics.requests.labels("http", str(sent["status"])).inc()
             log_request(
                 protocol="http",
-                method=f"{request.method} {request.url.path}",
+                method=f"{scope['method']} {path}",
                 request_id=rid,
-                code=response.status_code,
+                code=sent["status"],
                 seconds=elapsed,
-                segments=request.state.segments,
-                error=getattr(request.state, "error", None),
+                segments=state.get("segments", 0),
+                error=state.get("error"),
             )
-        return response
 
 
 def _decode(core: ScoringCore, body: bytes) -> tuple[Any, list[Any]]:

@@ -70,6 +70,37 @@ def test_deeply_nested_json_is_a_counted_422_and_keeps_the_connection(server, de
     assert _metric(server, 'riskscreen_requests_total{code="422",protocol="http"}') == before + 1
 
 
+def _depth_by_loop(text: bytes) -> int:
+    """Oracle: the deepest bracket nesting, one byte at a time (strings already emptied)."""
+    depth = deepest = 0
+    for ch in text:
+        if ch in b"[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in b"]}":
+            depth -= 1
+    return deepest
+
+
+def test_nesting_depth_equals_a_byte_loop_on_random_and_real_bodies(gl_recording_path):
+    import numpy as np
+    from service_support import real_segments
+
+    from service.http_app import _outside_strings, json_nesting_depth
+
+    rng = np.random.default_rng(7)
+    alphabet = np.frombuffer(b'[]{}:,"1 a', np.uint8)
+    for size in [1, 2, 5, 40, 300, 5_000]:
+        for _ in range(20):
+            text = alphabet[rng.integers(0, alphabet.size, size)].tobytes().replace(b'"', b"")
+            assert json_nesting_depth(text) == _depth_by_loop(text), text[:80]
+    deep = b"[" * 70 + b"{}" + b"]" * 70
+    assert json_nesting_depth(deep) == _depth_by_loop(deep) == 71
+    for seg in real_segments(gl_recording_path, 3):
+        stripped = _outside_strings(json.dumps(seg).encode())
+        assert json_nesting_depth(stripped) == _depth_by_loop(stripped) > 3
+
+
 def test_brackets_inside_strings_do_not_count_as_nesting(server):
     seg = make_segment("[[[[" * 20 + '\\"{{{{' * 20)
     r = httpx.post(server.http_url + "/score", json=seg, timeout=10)
