@@ -23,7 +23,8 @@ queueing, features, decoding; the kernel's loopback work for the server's socket
 stime too). "server minus pipeline" leaves features and decoding out as well (the protocol and
 service layer alone). Also printed: batching on / off per concurrency, p50/p99 at half the peak
 load (an open loop at half the best closed-loop throughput of that protocol), and 1 vs 2
-workers (`--workers 2`, batching on). Figures are medians of --repeats runs. The servers run as
+workers (`--workers 2`, batching on). Figures are medians of --repeats runs; the servers compared
+(on / off, 1 / 2 workers) run side by side and take turns run by run. The servers run as
 separate processes (`python -m service serve`); only loopback addresses are used, and every level
 is bounded in requests and seconds.
 """
@@ -517,60 +518,78 @@ def main() -> None:
 
 
 def run_phases(args, model, segments, reference, settings, on, levels, protocols, skip, rows, half, workers):
-    """The measured phases (closed loops, half-load open loops, workers); appends to the lists."""
-    for name, extra in settings.items():
-        server = Server(model, extra).wait_ready()
-        try:
-            for protocol in protocols:
-                for c in levels:
-                    runs = []
-                    for _ in range(args.repeats):  # each run with its reference measured right after it
+    """The measured phases (closed loops, half-load open loops, workers); appends to the lists.
+
+    The servers being compared (batching on and off; 1 and 2 workers) run side by side and take
+    turns run by run, so that a drift in the machine's speed (it moves by 1.5x within a day here)
+    falls on both alike instead of on whichever was measured later."""
+    servers = {name: Server(model, extra) for name, extra in settings.items()}
+    measured: dict[tuple[str, str, int], dict] = {}
+    try:
+        for server in servers.values():
+            server.wait_ready()
+        for protocol in protocols:
+            for c in levels:
+                runs: dict[str, list[dict]] = {name: [] for name in servers}
+                for _ in range(args.repeats):  # each run with its reference measured right after it
+                    for name, server in servers.items():
                         r = asyncio.run(run_level(protocol, server, segments, c, args.requests, args.seconds))
-                        runs.append(_with_reference(r, reference, args.reference_seconds))
-                    row = _median(runs)
+                        runs[name].append(_with_reference(r, reference, args.reference_seconds))
+                for name, mine in runs.items():
+                    row = _median(mine)
                     row.update(protocol=protocol, batching=name, concurrency=c)
-                    rows.append(row)
-                    print(
-                        f"  {protocol} batching={name} c={c}: {row['throughput']:.1f} seg/s "
-                        f"({row['of_ceiling']:.0f}% of onnxruntime alone {row['ceiling']:.1f}), "
-                        f"p50 {row['p50_ms']:.1f} ms, p99 {row['p99_ms']:.1f} ms, "
-                        f"batch {row['mean_batch']:.1f}, "
-                        f"padding {row['padding']:.0f}%, server cpu {row['cpu_ms']:.2f} ms/seg, "
-                        f"overhead {row['overhead_ms']:.2f} ms/seg, errors {row['errors']:.0f}",
-                        flush=True,
-                    )
-                if name == "on" and "half-load" not in skip:
-                    mine = [r for r in rows if (r["protocol"], r["batching"]) == (protocol, name)]
-                    peak = max(r["throughput"] for r in mine)
-                    runs = []
-                    for _ in range(args.repeats):
-                        load = run_open(protocol, server, segments, peak / 2, args.requests, args.seconds)
-                        runs.append(asyncio.run(load))
-                    h = _median(runs)
-                    h.update(protocol=protocol, rate=peak / 2)
-                    half.append(h)
-                    print(f"  {protocol} open loop at {peak / 2:.1f} seg/s (half peak): "
-                          f"p50 {h['p50_ms']:.1f} ms, p99 {h['p99_ms']:.1f} ms", flush=True)
-        finally:
+                    measured[(name, protocol, c)] = row
+                    _print_row(row)
+            if "on" in servers and "half-load" not in skip:
+                peak = max(r["throughput"] for (b, p, _), r in measured.items() if (b, p) == ("on", protocol))
+                runs_open = []
+                for _ in range(args.repeats):
+                    load = run_open(protocol, servers["on"], segments, peak / 2, args.requests, args.seconds)
+                    runs_open.append(asyncio.run(load))
+                h = _median(runs_open)
+                h.update(protocol=protocol, rate=peak / 2)
+                half.append(h)
+                print(f"  {protocol} open loop at {peak / 2:.1f} seg/s (half peak): "
+                      f"p50 {h['p50_ms']:.1f} ms, p99 {h['p99_ms']:.1f} ms", flush=True)
+    finally:
+        for server in servers.values():
             server.stop()
+    rows += [measured[(name, p, c)] for name in servers for p in protocols for c in levels]
     if "workers" not in skip:
-        for n in (1, 2):
-            server = Server(model, on, workers=n).wait_ready()
-            try:
-                for protocol in protocols:
-                    runs = []
-                    for _ in range(args.repeats):
-                        r = asyncio.run(run_level(protocol, server, segments, args.workers_concurrency,
-                                                  args.requests, args.seconds))
-                        runs.append(r)
-                    w = _median(runs)
+        pools = {n: Server(model, on, workers=n) for n in (1, 2)}
+        try:
+            for server in pools.values():
+                server.wait_ready()
+            for protocol in protocols:
+                runs_w: dict[int, list[dict]] = {n: [] for n in pools}
+                for _ in range(args.repeats):
+                    for n, server in pools.items():
+                        runs_w[n].append(asyncio.run(run_level(protocol, server, segments,
+                                                               args.workers_concurrency, args.requests,
+                                                               args.seconds)))
+                for n, mine in runs_w.items():
+                    w = _median(mine)
                     w.update(protocol=protocol, workers=n)
                     workers.append(w)
                     print(f"  {protocol} workers={n} c={args.workers_concurrency}: "
                           f"{w['throughput']:.1f} seg/s, p50 {w['p50_ms']:.1f} ms, p99 {w['p99_ms']:.1f} ms",
                           flush=True)
-            finally:
+        finally:
+            for server in pools.values():
                 server.stop()
+
+
+def _print_row(row: dict) -> None:
+    print(
+        f"  {row['protocol']} batching={row['batching']} c={row['concurrency']}: "
+        f"{row['throughput']:.1f} seg/s "
+        f"({row['of_ceiling']:.0f}% of onnxruntime alone {row['ceiling']:.1f}), "
+        f"p50 {row['p50_ms']:.1f} ms, p99 {row['p99_ms']:.1f} ms, "
+        f"batch {row['mean_batch']:.1f}, "
+        f"padding {row['padding']:.0f}%, server cpu {row['cpu_ms']:.2f} ms/seg, "
+        f"overhead {row['overhead_ms']:.2f} ms/seg, errors {row['errors']:.0f}",
+        flush=True,
+    )
 
 
 def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: argparse.Namespace) -> None:
