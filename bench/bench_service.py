@@ -22,8 +22,8 @@ everything but the model and the network (HTTP/gRPC framework, JSON/protobuf, va
 queueing, features, decoding; the kernel's loopback work for the server's sockets is in its
 stime too). "server minus pipeline" leaves features and decoding out as well (the protocol and
 service layer alone). Also printed: batching on / off per concurrency, p50/p99 at half the peak
-load (an open loop at half the best closed-loop throughput of that protocol), and 1 vs 2
-workers (`--workers 2`, batching on). Figures are medians of --repeats runs; the servers compared
+load (an open loop at half the closed-loop throughput at the highest concurrency, measured right
+before each open loop), and 1 vs 2 workers (`--workers 2`, batching on). Figures are medians of --repeats runs; the servers compared
 (on / off, 1 / 2 workers) run side by side and take turns run by run. The servers run as
 separate processes (`python -m service serve`); only loopback addresses are used, and every level
 is bounded in requests and seconds.
@@ -541,15 +541,9 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
                     measured[(name, protocol, c)] = row
                     _print_row(row)
             if "on" in servers and "half-load" not in skip:
-                peak = max(r["throughput"] for (b, p, _), r in measured.items() if (b, p) == ("on", protocol))
-                runs_open = []
-                for _ in range(args.repeats):
-                    load = run_open(protocol, servers["on"], segments, peak / 2, args.requests, args.seconds)
-                    runs_open.append(asyncio.run(load))
-                h = _median(runs_open)
-                h.update(protocol=protocol, rate=peak / 2)
+                h = _half_load(args, servers["on"], protocol, segments, max(levels))
                 half.append(h)
-                print(f"  {protocol} open loop at {peak / 2:.1f} seg/s (half peak): "
+                print(f"  {protocol} open loop at {h['rate']:.1f} seg/s (half peak): "
                       f"p50 {h['p50_ms']:.1f} ms, p99 {h['p99_ms']:.1f} ms", flush=True)
     finally:
         for server in servers.values():
@@ -577,6 +571,20 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
         finally:
             for server in pools.values():
                 server.stop()
+
+
+def _half_load(args, server: Server, protocol: str, segments: list[dict], clients: int) -> dict[str, float]:
+    """p50/p99 of an open loop at half the peak, the peak measured right before each open loop (a
+    closed loop of `clients`), so that a change in the machine's speed since the closed-loop rows
+    cannot put "half" near saturation. Medians over --repeats; `rate` is the median rate."""
+    runs, rates = [], []
+    for _ in range(args.repeats):
+        peak = asyncio.run(run_level(protocol, server, segments, clients, args.requests, args.seconds))
+        rates.append(peak["throughput"] / 2)
+        runs.append(asyncio.run(run_open(protocol, server, segments, rates[-1], args.requests, args.seconds)))
+    h = _median(runs)
+    h.update(protocol=protocol, rate=statistics.median(rates))
+    return h
 
 
 def _print_row(row: dict) -> None:
