@@ -312,7 +312,10 @@ class _RequestContext:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        headers = {k.decode(): v.decode("latin-1") for k, v in scope["headers"] if k in _WANTED_HEADERS}
+        headers: dict[str, str] = {}
+        for k, v in scope["headers"]:  # the first of repeated headers, as Starlette's Headers.get
+            if k in _WANTED_HEADERS:
+                headers.setdefault(k.decode(), v.decode("latin-1"))
         rid = headers.get(REQUEST_ID_HEADER) or uuid.uuid4().hex
         state = scope.setdefault("state", {})
         state["request_id"], state["segments"] = rid, 0
