@@ -23,10 +23,14 @@ queueing, features, decoding; the kernel's loopback work for the server's socket
 stime too). "server minus pipeline" leaves features and decoding out as well (the protocol and
 service layer alone). Also printed: batching on / off per concurrency, p50/p99 at half the peak
 load (an open loop at half the closed-loop throughput at the highest concurrency, measured right
-before each open loop), and 1 vs 2 workers (`--workers 2`, batching on). Figures are medians of --repeats runs; the servers compared
-(on / off, 1 / 2 workers) run side by side and take turns run by run. The servers run as
-separate processes (`python -m service serve`); only loopback addresses are used, and every level
-is bounded in requests and seconds.
+before each open loop), and 1 vs 2 workers (`--workers 2`, batching on). Figures are medians of
+--repeats runs; the servers compared (on / off, 1 / 2 workers) run side by side and take turns
+run by run. Closed loops come from wrk (HTTP) and h2load (gRPC) when both are installed
+(`apt-get install wrk nghttp2-client`; `--load-generator`), which barely use CPU, each sending
+one real segment (the median-sized one) on every request, and the references then use that
+segment too; otherwise, and for the open loops, from this process (asyncio, cycling through the
+segments). The servers run as separate processes (`python -m service serve`); only loopback
+addresses are used, and every level is bounded in requests and seconds.
 """
 
 from __future__ import annotations
@@ -151,8 +155,16 @@ class Server:
         """Counters of the server's /metrics (summed over workers): batch sizes, agent rows."""
         import httpx
 
-        out = {"batch_sum": 0.0, "batch_count": 0.0, "rows_real": 0.0, "rows_padding": 0.0}
+        out = {"batch_sum": 0.0, "batch_count": 0.0, "rows_real": 0.0, "rows_padding": 0.0,
+               "failed_http": 0.0, "failed_grpc": 0.0}
         for line in httpx.get(f"http://127.0.0.1:{self.http_port}/metrics", timeout=10).text.splitlines():
+            if line.startswith("riskscreen_requests_total{"):  # failed answers, per protocol
+                labels, value = line.rsplit(" ", 1)
+                # not failures: 200 / OK, and the calls a load generator leaves in flight when its
+                # time is up (the client goes away: 499 / CANCELLED)
+                for protocol, fine in (("http", ('"200"', '"499"')), ("grpc", ('"OK"', '"CANCELLED"'))):
+                    if f'protocol="{protocol}"' in labels and not any(f"code={c}" in labels for c in fine):
+                        out[f"failed_{protocol}"] += float(value)
             if line.startswith("riskscreen_batch_segments_sum"):
                 out["batch_sum"] = float(line.split()[1])
             elif line.startswith("riskscreen_batch_segments_count"):
@@ -328,14 +340,21 @@ class Client:
 
 def _summary(server: Server, before: dict, after: dict, cpu: float, lat: list[float], wall: float,
              errors: int) -> dict[str, float]:
+    p50, p99 = (float(np.percentile(lat, q)) if lat else float("nan") for q in (50, 99))
+    return _summary_of(before, after, cpu, len(lat), wall, p50, p99, errors)
+
+
+def _summary_of(before: dict, after: dict, cpu: float, done: int, wall: float, p50_s: float, p99_s: float,
+                errors: int) -> dict[str, float]:
+    """One run's row: client-side throughput and latency, server-side batches, padding and CPU."""
     batches = after["batch_count"] - before["batch_count"]
     segs = after["batch_sum"] - before["batch_sum"]
     real = after["rows_real"] - before["rows_real"]
     pad = after["rows_padding"] - before["rows_padding"]
     return {
-        "throughput": len(lat) / wall,
-        "p50_ms": 1000 * float(np.percentile(lat, 50)) if lat else float("nan"),
-        "p99_ms": 1000 * float(np.percentile(lat, 99)) if lat else float("nan"),
+        "throughput": done / wall,
+        "p50_ms": 1000 * p50_s,
+        "p99_ms": 1000 * p99_s,
         "mean_batch": segs / batches if batches else float("nan"),
         "padding": 100.0 * pad / (real + pad) if real + pad else float("nan"),
         "cpu_ms": 1000.0 * cpu / segs if segs else float("nan"),
@@ -365,6 +384,97 @@ async def run_open(
         lat, wall, errors = await _open_loop(client.send, client.payloads, rate, requests, max_seconds, 64)
         cpu = server.cpu_seconds() - cpu0
         return _summary(server, before, server.stats(), cpu, lat, wall, errors)
+
+
+NATIVE_TOOLS = {"http": "wrk", "grpc": "h2load"}
+GRPC_SCORE_PATH = "/riskscreen.v1.RiskScorer/Score"
+
+
+class NativeLoad:
+    """Closed loops from load generators written in C that barely use CPU (the issue's ask: on 2
+    cores a Python client takes CPU from the server it measures): wrk for HTTP (a Lua script
+    POSTs one JSON body) and h2load for gRPC (one length-prefixed ScoreRequest frame over h2c,
+    per-request times from its --log-file). Both send the same one segment on every request; h2load
+    cannot read gRPC's status, so the server's request counters tell the failures."""
+
+    def __init__(self, segment: dict) -> None:
+        from service.client import pb2
+        from service.convert import dict_to_segment
+
+        self.dir = Path(tempfile.mkdtemp(prefix="bench-load-"))
+        message = pb2.ScoreRequest(segments=[dict_to_segment(pb2, segment)]).SerializeToString()
+        (self.dir / "score.grpc").write_bytes(b"\x00" + len(message).to_bytes(4, "big") + message)
+        (self.dir / "score.json").write_text(json.dumps(segment))
+        (self.dir / "post.lua").write_text(
+            'wrk.method = "POST"\nwrk.headers["Content-Type"] = "application/json"\n'
+            f'local f = io.open("{self.dir / "score.json"}", "rb")\nwrk.body = f:read("*a")\nf:close()\n'
+        )
+
+    @staticmethod
+    def available() -> bool:
+        import shutil
+
+        return all(shutil.which(tool) for tool in NATIVE_TOOLS.values())
+
+    def _command(self, protocol: str, server: Server, clients: int, seconds: float, log: Path) -> list[str]:
+        if protocol == "http":
+            return ["wrk", "-t1", f"-c{clients}", f"-d{seconds:g}s", "--latency", "--timeout", "30s",
+                    "-s", str(self.dir / "post.lua"), f"http://127.0.0.1:{server.http_port}/score"]
+        return ["h2load", f"-c{clients}", "-m1", f"-D{seconds:g}", "-d", str(self.dir / "score.grpc"),
+                "-H", "content-type: application/grpc", "-H", "te: trailers", f"--log-file={log}",
+                f"http://127.0.0.1:{server.grpc_port}{GRPC_SCORE_PATH}"]
+
+    def run(self, protocol: str, server: Server, clients: int, seconds: float) -> dict[str, float]:
+        log = self.dir / "h2load.log"
+        warm = self._command(protocol, server, min(clients, 4), 1, log)
+        subprocess.run(warm, capture_output=True, text=True, check=True, timeout=120)
+        log.unlink(missing_ok=True)  # h2load appends to its log
+        before, cpu0 = server.stats(), server.cpu_seconds()
+        out = subprocess.run(self._command(protocol, server, clients, seconds, log), capture_output=True,
+                             text=True, check=True, timeout=seconds + 120).stdout
+        cpu = server.cpu_seconds() - cpu0
+        after = server.stats()
+        failed = after[f"failed_{protocol}"] - before[f"failed_{protocol}"]
+        if protocol == "http":
+            done, wall, p50, p99, errors = _parse_wrk(out)
+        else:
+            done, wall, p50, p99, errors = _parse_h2load(out, log)
+        return _summary_of(before, after, cpu, done, wall, p50, p99, max(errors, int(failed)))
+
+
+_WRK_UNITS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "m": 60.0}
+
+
+def _wrk_seconds(text: str) -> float:
+    number = text.rstrip("usm")
+    return float(number) * _WRK_UNITS[text[len(number):]]
+
+
+def _parse_wrk(out: str) -> tuple[int, float, float, float, int]:
+    """wrk --latency's report -> (requests, seconds, p50 s, p99 s, errors)."""
+    import re
+
+    done, wall = re.search(r"(\d+) requests in ([\d.]+\w+),", out).groups()
+    pct = dict(re.findall(r"^\s+(50|99)%\s+(\S+)$", out, re.M))
+    errors = sum(int(n) for n in re.findall(r"(?:connect|read|write|timeout) (\d+)", out))
+    bad = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    return (int(done), _wrk_seconds(wall), _wrk_seconds(pct["50"]), _wrk_seconds(pct["99"]),
+            errors + (int(bad.group(1)) if bad else 0))
+
+
+def _parse_h2load(out: str, log: Path) -> tuple[int, float, float, float, int]:
+    """h2load's summary and --log-file (start us, status, duration us per request) -> as _parse_wrk."""
+    import re
+
+    rows = [line.split("\t") for line in log.read_text().splitlines() if line.strip()]
+    durations = [int(r[2]) / 1e6 for r in rows if r[1].startswith("2")]
+    starts = [int(r[0]) / 1e6 for r in rows]
+    ends = [int(r[0]) / 1e6 + int(r[2]) / 1e6 for r in rows]
+    wall = max(ends) - min(starts) if rows else float("nan")
+    failed, errored, timeout = (int(v) for v in re.search(
+        r"(\d+) failed, (\d+) errored, (\d+) timeout", out).groups())
+    p50, p99 = (float(np.percentile(durations, q)) if durations else float("nan") for q in (50, 99))
+    return len(durations), wall, p50, p99, failed + errored + timeout + (len(rows) - len(durations))
 
 
 class Reference:
@@ -472,6 +582,9 @@ def main() -> None:
     ap.add_argument("--workers-concurrency", type=int, default=32, help="clients of the 1 vs 2 workers runs")
     ap.add_argument("--skip", default="", help="leave out (comma list): batching-off, half-load, workers")
     ap.add_argument("--quick", action="store_true", help="200 requests, 3 s, 1 repeat per level")
+    ap.add_argument("--load-generator", choices=("auto", "native", "python"), default="auto",
+                    help="closed loops from wrk + h2load (native), this process (python), or native "
+                         "when both tools are installed (auto)")
     args = ap.parse_args()
     if args.quick:
         args.requests, args.seconds, args.repeats, args.reference_seconds = 200, 3.0, 1, 1.0
@@ -484,10 +597,19 @@ def main() -> None:
 
     segments = real_segments(Path(args.recording), args.segments)
     agents = [len(s["agents"]) for s in segments]
+    args.native = None
+    if args.load_generator == "native" or (args.load_generator == "auto" and NativeLoad.available()):
+        if not NativeLoad.available():
+            raise SystemExit("--load-generator native needs wrk and h2load (Debian: wrk nghttp2-client)")
+        one = segments[int(np.argsort(agents, kind="stable")[len(agents) // 2])]  # the median-sized segment
+        args.native = NativeLoad(one)
+        segments = [one] * len(segments)  # what the references and the open loops use as well
+    generator = "wrk (HTTP) and h2load (gRPC), one segment" if args.native else "this process (asyncio)"
     print(
         f"model {model.name}, {len(segments)} real segments from {Path(args.recording).name} "
         f"(agents per segment: median {statistics.median(agents)}, max {max(agents)}), "
-        f"cpu cores {os.cpu_count()}, load average at start {os.getloadavg()[0]:.1f}",
+        f"cpu cores {os.cpu_count()}, load average at start {os.getloadavg()[0]:.1f}; closed loops from "
+        f"{generator}",
         flush=True,
     )
     from service.config import ServiceConfig
@@ -533,7 +655,7 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
                 runs: dict[str, list[dict]] = {name: [] for name in servers}
                 for _ in range(args.repeats):  # each run with its reference measured right after it
                     for name, server in servers.items():
-                        r = asyncio.run(run_level(protocol, server, segments, c, args.requests, args.seconds))
+                        r = _closed_loop(args, protocol, server, segments, c)
                         runs[name].append(_with_reference(r, reference, args.reference_seconds))
                 for name, mine in runs.items():
                     row = _median(mine)
@@ -558,9 +680,8 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
                 runs_w: dict[int, list[dict]] = {n: [] for n in pools}
                 for _ in range(args.repeats):
                     for n, server in pools.items():
-                        runs_w[n].append(asyncio.run(run_level(protocol, server, segments,
-                                                               args.workers_concurrency, args.requests,
-                                                               args.seconds)))
+                        clients = args.workers_concurrency
+                        runs_w[n].append(_closed_loop(args, protocol, server, segments, clients))
                 for n, mine in runs_w.items():
                     w = _median(mine)
                     w.update(protocol=protocol, workers=n)
@@ -579,12 +700,19 @@ def _half_load(args, server: Server, protocol: str, segments: list[dict], client
     cannot put "half" near saturation. Medians over --repeats; `rate` is the median rate."""
     runs, rates = [], []
     for _ in range(args.repeats):
-        peak = asyncio.run(run_level(protocol, server, segments, clients, args.requests, args.seconds))
+        peak = _closed_loop(args, protocol, server, segments, clients)
         rates.append(peak["throughput"] / 2)
         runs.append(asyncio.run(run_open(protocol, server, segments, rates[-1], args.requests, args.seconds)))
     h = _median(runs)
     h.update(protocol=protocol, rate=statistics.median(rates))
     return h
+
+
+def _closed_loop(args, protocol: str, server: Server, segments: list[dict], clients: int) -> dict[str, float]:
+    """One closed-loop run: wrk / h2load when `args.native` is set, else this process's clients."""
+    if args.native is not None:
+        return args.native.run(protocol, server, clients, args.seconds)
+    return asyncio.run(run_level(protocol, server, segments, clients, args.requests, args.seconds))
 
 
 def _print_row(row: dict) -> None:
