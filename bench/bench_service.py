@@ -410,6 +410,11 @@ class NativeLoad:
             f'local f = io.open("{self.dir / "score.json"}", "rb")\nwrk.body = f:read("*a")\nf:close()\n'
         )
 
+    def close(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.dir, ignore_errors=True)
+
     @staticmethod
     def available() -> bool:
         import shutil
@@ -636,6 +641,9 @@ def main() -> None:
         )
     except KeyboardInterrupt:  # e.g. `timeout -s INT`: print what was measured so far
         print("interrupted: the tables below hold the levels measured before", flush=True)
+    finally:
+        if args.native is not None:
+            args.native.close()
     print_tables(rows, half, workers, args)
 
 
