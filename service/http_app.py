@@ -166,11 +166,10 @@ def _load_json(body: bytes) -> Any:
     after it, duplicate object keys are refused: the colons outside strings must match the keys
     parsed, and only when they do not is the body re-read key by key to name the duplicate."""
     stripped = _outside_strings(body)
-    if stripped.count(b"[") + stripped.count(b"{") > MAX_JSON_DEPTH:
-        depth = json_nesting_depth(stripped)
-        if depth > MAX_JSON_DEPTH:
-            msg = f"JSON nested {depth} levels deep; at most {MAX_JSON_DEPTH} are allowed"
-            raise InputError.one("body", msg, "json_too_deep")
+    depth = json_nesting_depth(stripped)
+    if depth > MAX_JSON_DEPTH:
+        msg = f"JSON nested {depth} levels deep; at most {MAX_JSON_DEPTH} are allowed"
+        raise InputError.one("body", msg, "json_too_deep")
     try:
         payload = orjson.loads(body)
     except orjson.JSONDecodeError:
@@ -188,28 +187,6 @@ def _check_content_type(request: Request) -> None:
         raise WrongContentType(f"Content-Type must be application/json, got {shown}")
 
 
-RAW_RECEIVE_KEY = "riskscreen.raw_receive"
-
-
-class _KeepRawReceive:
-    """Outermost ASGI middleware: keeps the server's own `receive` in the scope, because the
-    `@app.middleware("http")` wrapper hides a disconnect from `request.is_disconnected()`."""
-
-    def __init__(self, app: Any) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
-        if scope["type"] == "http":
-            scope[RAW_RECEIVE_KEY] = receive
-        await self.app(scope, receive, send)
-
-
-async def client_disconnected(request: Request) -> bool:
-    """True once the HTTP client has gone away (never waits)."""
-    raw = request.scope.get(RAW_RECEIVE_KEY)
-    return await (Request(request.scope, raw) if raw is not None else request).is_disconnected()
-
-
 async def _unless_disconnected(request: Request, work: Any) -> Any:
     """Await `work`, cancelling it (its queued segments are then never computed) if the client
     disconnects meanwhile; ClientGone then.
@@ -218,8 +195,7 @@ async def _unless_disconnected(request: Request, work: Any) -> Any:
     `http.disconnect` (or its end of the response): one waiting `receive()` tells at once,
     without polling the connection."""
     task = asyncio.ensure_future(work)
-    receive = request.scope.get(RAW_RECEIVE_KEY) or request.receive
-    watch = asyncio.ensure_future(receive())
+    watch = asyncio.ensure_future(request.receive())
     try:
         done, _ = await asyncio.wait({task, watch}, return_when=asyncio.FIRST_COMPLETED)
         if task not in done and watch.result().get("type") == "http.disconnect":
@@ -262,14 +238,13 @@ def create_app(core: ScoringCore) -> FastAPI:
         docs_url=None,  # served below from the installed swagger-ui-bundle: works offline
         redoc_url=None,
     )
-    _add_request_context(app, core.metrics, load_api_keys(core.cfg))
     _add_score_route(app, core)
     _add_health_routes(app, core)
     _add_info_routes(app, core)
     _add_inference_protocol_routes(app, core)
     _add_docs(app)
     app.openapi = _openapi_with_segment_models(app, core.schemas)
-    app.add_middleware(_KeepRawReceive)  # added last = outermost
+    app.add_middleware(_RequestContext, metrics=core.metrics, api_keys=load_api_keys(core.cfg))
     return app
 
 
@@ -286,11 +261,6 @@ def _unauthenticated(rid: str) -> JSONResponse:
         rid,
         headers={"WWW-Authenticate": "Bearer"},
     )
-
-
-def _add_request_context(app: FastAPI, metrics: Metrics, api_keys: list[bytes]) -> None:
-    """Install the middleware every request passes: request id, API key check, log line, metrics."""
-    app.add_middleware(_RequestContext, metrics=metrics, api_keys=api_keys)
 
 
 _WANTED_HEADERS = frozenset({REQUEST_ID_HEADER.encode(), API_KEY_HEADER.encode(), b"authorization"})
@@ -457,7 +427,7 @@ def _add_score_route(app: FastAPI, core: ScoringCore) -> None:
                 loop = asyncio.get_running_loop()
                 payload, prepared = await loop.run_in_executor(decode_pool, _decode, core, body)
             request.state.segments = len(prepared)
-            if await client_disconnected(request):
+            if await request.is_disconnected():
                 raise ClientGone("the client disconnected before its segments were queued")
             scored = await _unless_disconnected(
                 request, core.score(prepared, core.deadline_from_timeout(timeout))
