@@ -16,13 +16,16 @@ class JsonLineFormatter(logging.Formatter):
     """Messages that are already JSON objects pass through with time and level added."""
 
     def format(self, record: logging.LogRecord) -> str:
-        msg = record.getMessage()
-        try:
-            body = orjson.loads(msg)
-            if not isinstance(body, dict):
-                raise ValueError
-        except ValueError:  # orjson.JSONDecodeError is a ValueError
-            body = {"message": msg}
+        if isinstance(record.msg, JsonFields) and not record.args:
+            body = record.msg.fields  # ours: taken as they are, not serialised and parsed back
+        else:
+            msg = record.getMessage()
+            try:
+                body = orjson.loads(msg)
+                if not isinstance(body, dict):
+                    raise ValueError
+            except ValueError:  # orjson.JSONDecodeError is a ValueError
+                body = {"message": msg}
         line = {
             "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
             + f".{int(record.msecs):03d}Z",
@@ -33,6 +36,19 @@ class JsonLineFormatter(logging.Formatter):
         if record.exc_info:
             line["exception"] = self.formatException(record.exc_info)
         return _json_text(line)
+
+
+class JsonFields:
+    """A log message that is a JSON object. JsonLineFormatter takes its fields as they are; any
+    other handler sees its JSON text (`str`, made only when asked for)."""
+
+    __slots__ = ("fields",)
+
+    def __init__(self, fields: dict[str, Any]) -> None:
+        self.fields = fields
+
+    def __str__(self) -> str:
+        return _json_text(self.fields)
 
 
 def _json_text(value: dict[str, Any]) -> str:
@@ -53,7 +69,7 @@ def configure_logging(level: str = "info") -> None:
 
 
 def log_event(event: str, **fields: Any) -> None:
-    logging.getLogger("riskscreen.service").info(_json_text({"event": event, **fields}))
+    logging.getLogger("riskscreen.service").info(JsonFields({"event": event, **fields}))
 
 
 def log_request(
@@ -77,4 +93,4 @@ def log_request(
     }
     if error:
         fields["error"] = error[:500]
-    logging.getLogger(ACCESS_LOGGER).info(_json_text(fields))
+    logging.getLogger(ACCESS_LOGGER).info(JsonFields(fields))
