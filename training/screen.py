@@ -41,6 +41,7 @@ per-part row batches, so other sinks (a database, Ray) consume the same rows.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
@@ -427,7 +428,7 @@ def screen_windows(windows: Iterable[Any], model: OnnxScreener, extra: dict[str,
     cols = empty_columns(extra)
     windows = list(windows)
     bounds = batch_bounds([w.num_agents for w in windows], cfg.batch_size)
-    for batch in (windows[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)):
+    for batch in (windows[lo:hi] for lo, hi in itertools.pairwise(bounds)):
         segs = [w.segment for w in batch]
         scored = model.score(segs)
         others = {name: m.score(segs) for name, m in extra.items()}
