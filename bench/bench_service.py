@@ -39,6 +39,8 @@ import argparse
 import asyncio
 import json
 import os
+import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -411,14 +413,10 @@ class NativeLoad:
         )
 
     def close(self) -> None:
-        import shutil
-
         shutil.rmtree(self.dir, ignore_errors=True)
 
     @staticmethod
     def available() -> bool:
-        import shutil
-
         return all(shutil.which(tool) for tool in NATIVE_TOOLS.values())
 
     def _command(self, protocol: str, server: Server, clients: int, seconds: float, log: Path) -> list[str]:
@@ -457,8 +455,6 @@ def _wrk_seconds(text: str) -> float:
 
 def _parse_wrk(out: str) -> tuple[int, float, float, float, int]:
     """wrk --latency's report -> (requests, seconds, p50 s, p99 s, errors)."""
-    import re
-
     done, wall = re.search(r"(\d+) requests in ([\d.]+\w+),", out).groups()
     pct = dict(re.findall(r"^\s+(50|99)%\s+(\S+)$", out, re.M))
     errors = sum(int(n) for n in re.findall(r"(?:connect|read|write|timeout) (\d+)", out))
@@ -469,8 +465,6 @@ def _parse_wrk(out: str) -> tuple[int, float, float, float, int]:
 
 def _parse_h2load(out: str, log: Path) -> tuple[int, float, float, float, int]:
     """h2load's summary and --log-file (start us, status, duration us per request) -> as _parse_wrk."""
-    import re
-
     rows = [line.split("\t") for line in log.read_text().splitlines() if line.strip()]
     durations = [int(r[2]) / 1e6 for r in rows if r[1].startswith("2")]
     starts = [int(r[0]) / 1e6 for r in rows]
