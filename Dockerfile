@@ -20,7 +20,10 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PATH=/opt/venv/bin:$PATH \
     PYTHONPATH=/app \
-    RISKSCREEN_HOST=0.0.0.0
+    RISKSCREEN_HOST=0.0.0.0 \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
+# NUMBA_CACHE_DIR: the non-root user cannot write next to the code; numba compiles the pair
+# loops (risk_labels/pair_kernels.py) there once per container, during warm-up, not per request
 
 # CUDA base images have no Python 3.11: install it there (python:3.11-slim already has it)
 RUN command -v python3.11 >/dev/null 2>&1 || (apt-get update \

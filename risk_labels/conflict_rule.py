@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from risk_labels.geometry import box_overlap, ttc_boxes
+from risk_labels import pair_kernels
 from risk_labels.types import FRAME_DT_S
 
 
@@ -158,104 +158,18 @@ def vehicle_pairs(tracks: WindowTracks, cfg: ConflictConfig) -> tuple[np.ndarray
     return idx[i], idx[j]
 
 
-_CULL_MIN_ENTRIES = 16384  # (pair, frame) entries from which `pair_frame_ttc` culls pairs first
-
-
-def _boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon: float) -> np.ndarray:
-    """(P,) False for pairs whose centres can never come within the two circumradii at any
-    future frame within the horizon: a conservative cull of `pair_frame_ttc`'s per-frame test.
-
-    At frame f agent a's centre moves along x[a, f] + vx[a, f] t, t in [0, horizon], inside the
-    box spanned by its positions at t = 0 and t = horizon, so over all its observed frames it
-    stays inside one axis-aligned box. Two centres at the same t lie in their own boxes, so their
-    distance is at least the gap between the boxes; a pair whose gap exceeds the reach sum (with
-    a margin far above rounding) fails the per-frame test at every frame. NaN keeps the pair.
-    """
-    if i.size == 0 or x.shape[1] == 0:
-        return np.zeros(i.shape, dtype=bool)
-    ex, ey = x + vx * horizon, y + vy * horizon
-    with np.errstate(invalid="ignore"):
-        if valid.all():  # predicted futures: every frame observed
-            seen = np.ones(x.shape[0], dtype=bool)
-            lox, hix = np.minimum(x.min(axis=1), ex.min(axis=1)), np.maximum(x.max(axis=1), ex.max(axis=1))
-            loy, hiy = np.minimum(y.min(axis=1), ey.min(axis=1)), np.maximum(y.max(axis=1), ey.max(axis=1))
-        else:
-            seen = valid.any(axis=1)
-            lox = np.where(valid, np.minimum(x, ex), np.inf).min(axis=1)
-            hix = np.where(valid, np.maximum(x, ex), -np.inf).max(axis=1)
-            loy = np.where(valid, np.minimum(y, ey), np.inf).min(axis=1)
-            hiy = np.where(valid, np.maximum(y, ey), -np.inf).max(axis=1)
-        scale = np.where(seen, np.maximum(np.maximum(np.abs(lox), np.abs(hix)),
-                                          np.maximum(np.abs(loy), np.abs(hiy))), 0.0)
-        margin = 1e-6 * (1.0 + np.maximum(scale[i], scale[j]))  # m, >> rounding of the test's arithmetic
-        gx = np.maximum(np.maximum(lox[j] - hix[i], lox[i] - hix[j]) - margin, 0.0)
-        gy = np.maximum(np.maximum(loy[j] - hiy[i], loy[i] - hiy[j]) - margin, 0.0)
-        r = reach[i] + reach[j]
-        far = gx * gx + gy * gy > r * r * (1.0 + 1e-9) + 1e-9
-    return ~far & seen[i] & seen[j]
-
-
 def pair_frame_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: ConflictConfig) -> np.ndarray:
     """(P, F) TTC of each pair at each future frame (s), inf where not computed: a frame where either
-    is unobserved, a parallel sideswipe, or a pair that cannot meet within the horizon.
+    is unobserved, a parallel sideswipe, or centres that cannot come within the two circumradii.
 
-    The cheap tests run on every (pair, frame): both observed, and the centres' closest approach
-    within the horizon (constant relative velocity) no further apart than the two circumradii, a
-    necessary condition for the boxes to touch. The sideswipe test and the exact box TTC run on
-    the survivors only.
+    Per (pair, frame): both observed, the centres' closest approach within the horizon (constant
+    relative velocity) no further apart than the two circumradii (a necessary condition for the
+    boxes to touch), not a sideswipe, then the exact box TTC; a compiled loop
+    (`risk_labels.pair_kernels`) that stops at the first failed test.
     """
-    h = tracks.n_history
-    sl = slice(h, tracks.num_frames)
-    x, y = np.asarray(tracks.x)[:, sl], np.asarray(tracks.y)[:, sl]
-    vx, vy = np.asarray(tracks.vx)[:, sl], np.asarray(tracks.vy)[:, sl]
-    psi, valid = np.asarray(tracks.psi)[:, sl], np.asarray(tracks.valid)[:, sl]
-    length, width = np.asarray(tracks.length), np.asarray(tracks.width)
-    reach = np.hypot(length, width) / 2
-    i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
-    horizon = cfg.ttc_horizon_s
-    ttc = np.full((i.size, x.shape[1]), np.inf)
-    if i.size * x.shape[1] >= _CULL_MIN_ENTRIES:
-        rows = np.flatnonzero(_boxes_may_meet(x, y, vx, vy, valid, reach, i, j, horizon))
-    else:  # a few pairs (a batch of one): the cull's own calls would cost more than they save
-        rows = np.arange(i.size)
-    if rows.size == 0:
-        return ttc
-    ii, jj = i[rows], j[rows]
-    ok = valid[ii] & valid[jj]
-    state = np.stack([x, y, vx, vy], axis=1)  # (N, 4, F): one gather per side instead of four
-    rel = state[jj]
-    rel -= state[ii]  # (dx, dy, dvx, dvy) of j relative to i
-    dx, dy, dvx, dvy = rel[:, 0], rel[:, 1], rel[:, 2], rel[:, 3]
-    # closest approach within the horizon, t = clip(-(d . dv) / max(|dv|^2, 1e-12), 0, horizon), and
-    # |d + dv t|^2, computed in place (the same operations in the same order as written out)
-    t_near = dx * dvx
-    t_near += dy * dvy
-    np.negative(t_near, out=t_near)
-    dv2 = dvx * dvx
-    dv2 += dvy * dvy
-    np.maximum(dv2, 1e-12, out=dv2)
-    t_near /= dv2
-    np.clip(t_near, 0.0, horizon, out=t_near)
-    cx = dvx * t_near
-    cx += dx
-    cy = dvy * t_near
-    cy += dy
-    cx *= cx
-    cy *= cy
-    cx += cy
-    r = (reach[ii] + reach[jj])[:, None]
-    ok &= cx <= r * r * (1.0 + 1e-9) + 1e-9
-    p, f = np.nonzero(ok)
-    if p.size == 0:
-        return ttc
-    a, b = ii[p], jj[p]
-    side = parallel_sideswipe(x[a, f], y[a, f], psi[a, f], width[a], x[b, f], y[b, f], psi[b, f],
-                              width[b], cfg.parallel_heading_deg)
-    p, f, a, b = rows[p[~side]], f[~side], a[~side], b[~side]
-    ttc[p, f] = ttc_boxes(x[a, f], y[a, f], psi[a, f], length[a], width[a], vx[a, f], vy[a, f],
-                          x[b, f], y[b, f], psi[b, f], length[b], width[b], vx[b, f], vy[b, f],
-                          horizon=horizon)
-    return ttc
+    return pair_kernels.pair_frame_ttc(tracks.x, tracks.y, tracks.vx, tracks.vy, tracks.psi, tracks.valid,
+                                       tracks.length, tracks.width, i, j, tracks.n_history,
+                                       cfg.ttc_horizon_s, cfg.parallel_heading_deg)
 
 
 def pair_min_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: ConflictConfig) -> np.ndarray:
@@ -264,38 +178,14 @@ def pair_min_ttc(tracks: WindowTracks, i: np.ndarray, j: np.ndarray, cfg: Confli
     return ttc.min(axis=1) if ttc.shape[1] else np.full(i.shape, np.inf)
 
 
-PET_PAIR_BLOCK = 256  # pairs whose T x T frame grids are examined at once (bounds memory)
-
-
 def pair_pet(tracks: WindowTracks, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """(P,) observed PET (s) over all window frames: min |a - b| dt with box_i(a) overlapping box_j(b).
 
-    Vectorised over pairs and frame pairs: the (pair, frame a, frame b) triples whose centres are
-    within the two half-diagonals (a cull that never drops an overlap) get one separating-axis test.
+    Frame pairs whose centres are further apart than the two half-diagonals (which never hold an
+    overlap) are skipped before the separating-axis test (compiled loop, `risk_labels.pair_kernels`).
     """
-    x, y, psi = (np.asarray(v, dtype=np.float64) for v in (tracks.x, tracks.y, tracks.psi))
-    valid = np.asarray(tracks.valid, dtype=bool)
-    length, width = np.asarray(tracks.length, dtype=np.float64), np.asarray(tracks.width, dtype=np.float64)
-    i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
-    out = np.full(i.shape, np.inf)
-    half_diag = np.hypot(length, width) / 2
-    for lo in range(0, i.size, PET_PAIR_BLOCK):
-        a, b = i[lo:lo + PET_PAIR_BLOCK], j[lo:lo + PET_PAIR_BLOCK]
-        d2 = (x[a][:, :, None] - x[b][:, None, :]) ** 2 + (y[a][:, :, None] - y[b][:, None, :]) ** 2
-        reach = (half_diag[a] + half_diag[b])[:, None, None]
-        near = (d2 <= reach * reach) & valid[a][:, :, None] & valid[b][:, None, :]
-        p, fa, fb = np.nonzero(near)
-        if p.size == 0:
-            continue
-        pa, pb = a[p], b[p]
-        hit = box_overlap(x[pa, fa], y[pa, fa], psi[pa, fa], length[pa], width[pa],
-                          x[pb, fb], y[pb, fb], psi[pb, fb], length[pb], width[pb])
-        if hit.any():
-            gap = np.full(a.size, np.iinfo(np.int64).max)
-            np.minimum.at(gap, p[hit], np.abs(fa[hit] - fb[hit]))
-            found = gap < np.iinfo(np.int64).max
-            out[lo + np.flatnonzero(found)] = gap[found] * tracks.dt
-    return out
+    return pair_kernels.pair_pet(tracks.x, tracks.y, tracks.psi, tracks.valid, tracks.length, tracks.width,
+                                 i, j, tracks.dt)
 
 
 def decide(tracks: WindowTracks, i, j, ttc: np.ndarray, pet_of, cfg: ConflictConfig) -> ConflictResult:

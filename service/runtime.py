@@ -32,6 +32,7 @@ from model.features import (
     decode_outputs,
 )
 from model.onnx_io import OnnxModelError, open_model
+from risk_labels.pair_kernels import warm_up as compile_pair_kernels
 from service.config import ServiceConfig
 
 log = logging.getLogger("riskscreen.service")
@@ -200,9 +201,11 @@ class ModelRuntime:
         return dict(zip(self.output_names, binding.copy_outputs_to_cpu(), strict=True))
 
     def warm_up(self) -> int:
-        """Run every bucket shape once (so none is planned on a live request); returns how many."""
+        """Run every bucket shape once (so none is planned on a live request) and compile the
+        decoder's pair loops; returns how many shapes."""
         shapes = self.buckets.all_shapes()
         t0 = time.perf_counter()
+        compile_pair_kernels()
         for b, n, m in shapes:
             out = self.run(dummy_features(self.feature_config, b, n, m))
             self.num_modes = int(out["mode_logits"].shape[1])

@@ -31,8 +31,8 @@ from model.features import (
 )
 from model.future_ssm import FUTURE_CONFLICTS, MIN_TTC_S, FutureSSM, _empty, predicted_states
 from model.polylines import drop_repeated_points, local_arc_length, polyline_lengths, pose_at_middle
-from risk_labels.conflict_rule import ConflictConfig, WindowTracks, pair_pet, parallel_sideswipe
-from risk_labels.geometry import ttc_boxes
+from risk_labels.conflict_rule import ConflictConfig, WindowTracks, parallel_sideswipe
+from risk_labels.geometry import box_overlap, ttc_boxes
 from risk_labels.types import normalise_agent_type
 
 
@@ -98,6 +98,41 @@ def pair_frame_ttc_reference(tracks: WindowTracks, i: np.ndarray, j: np.ndarray,
     return np.where(ttc <= cfg.ttc_horizon_s, ttc, np.inf)
 
 
+PET_PAIR_BLOCK = 256  # pairs whose T x T frame grids are examined at once (bounds memory)
+
+
+def pair_pet_reference(tracks: WindowTracks, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """`risk_labels.conflict_rule.pair_pet` before the compiled loop: (P,) observed PET (s) over all
+    window frames, min |a - b| dt with box_i(a) overlapping box_j(b).
+
+    Vectorised over pairs and frame pairs: the (pair, frame a, frame b) triples whose centres are
+    within the two half-diagonals (a cull that never drops an overlap) get one separating-axis test.
+    """
+    x, y, psi = (np.asarray(v, dtype=np.float64) for v in (tracks.x, tracks.y, tracks.psi))
+    valid = np.asarray(tracks.valid, dtype=bool)
+    length, width = np.asarray(tracks.length, dtype=np.float64), np.asarray(tracks.width, dtype=np.float64)
+    i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
+    out = np.full(i.shape, np.inf)
+    half_diag = np.hypot(length, width) / 2
+    for lo in range(0, i.size, PET_PAIR_BLOCK):
+        a, b = i[lo:lo + PET_PAIR_BLOCK], j[lo:lo + PET_PAIR_BLOCK]
+        d2 = (x[a][:, :, None] - x[b][:, None, :]) ** 2 + (y[a][:, :, None] - y[b][:, None, :]) ** 2
+        reach = (half_diag[a] + half_diag[b])[:, None, None]
+        near = (d2 <= reach * reach) & valid[a][:, :, None] & valid[b][:, None, :]
+        p, fa, fb = np.nonzero(near)
+        if p.size == 0:
+            continue
+        pa, pb = a[p], b[p]
+        hit = box_overlap(x[pa, fa], y[pa, fa], psi[pa, fa], length[pa], width[pa],
+                          x[pb, fb], y[pb, fb], psi[pb, fb], length[pb], width[pb])
+        if hit.any():
+            gap = np.full(a.size, np.iinfo(np.int64).max)
+            np.minimum.at(gap, p[hit], np.abs(fa[hit] - fb[hit]))
+            found = gap < np.iinfo(np.int64).max
+            out[lo + np.flatnonzero(found)] = gap[found] * tracks.dt
+    return out
+
+
 # --- model.future_ssm ---
 
 
@@ -153,7 +188,7 @@ def future_ssm_batch_reference(items, dt: float, cfg: ConflictConfig | None = No
     cand = np.flatnonzero((min_ttc >= 0) & (min_ttc <= cfg.ttc_max_s))
     conflict = np.zeros(min_ttc.shape, bool)
     if cand.size:
-        pet = pair_pet(tracks, rows_a[cand], rows_b[cand])
+        pet = pair_pet_reference(tracks, rows_a[cand], rows_b[cand])
         conflict[cand] = (pet >= 0) & (pet <= cfg.pet_max_s)
     start = 0
     for s, n_seg, agents, probs, a, b, _mode, ra, _rb in jobs:

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 import pytest
-from fast_path_reference import pair_frame_ttc_reference
+from fast_path_reference import pair_frame_ttc_reference, pair_pet_reference
 
-from risk_labels.conflict_rule import _boxes_may_meet, pair_frame_ttc
+from risk_labels.conflict_rule import pair_frame_ttc
 from training.conflicts import (
     ConflictConfig,
     WindowTracks,
@@ -215,17 +215,7 @@ def test_fast_equals_reference_on_real_windows(gl_recording_path):
     assert checked >= 10  # enough multi-agent windows were compared
 
 
-# --- the swept-box pre-cull of pair_frame_ttc only skips work: exactly the old per-frame TTC ---
-
-
-@pytest.fixture(params=["culled", "default"])
-def cull(request, monkeypatch):
-    """Run with the pair cull forced on for any size, and with the default size threshold."""
-    import risk_labels.conflict_rule as rule
-
-    if request.param == "culled":
-        monkeypatch.setattr(rule, "_CULL_MIN_ENTRIES", 0)
-    return request.param
+# --- the compiled pair loops (risk_labels.pair_kernels) equal the numpy kernels they replaced ---
 
 
 def _real_windows(rec, max_agents: int):
@@ -249,18 +239,19 @@ def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize("horizon", [10.0, 4.0, 0.5])
 @pytest.mark.parametrize("seed", range(8))
-def test_pair_frame_ttc_equals_the_unculled_reference_on_random_windows(seed, horizon, cull):
+def test_pair_frame_ttc_equals_the_numpy_reference_on_random_windows(seed, horizon):
 
     tracks = _random_tracks(100 + seed, 14)
     cfg = ConflictConfig(ttc_horizon_s=horizon)
     i, j = _all_pairs(14)
     fast, ref = pair_frame_ttc(tracks, i, j, cfg), pair_frame_ttc_reference(tracks, i, j, cfg)
     assert np.array_equal(fast, ref)
-    assert np.isfinite(ref).any()  # the comparison saw closing pairs, not only culled ones
+    assert np.isfinite(ref).any()  # the comparison saw closing pairs, not only rejected ones
 
 
-def test_pair_frame_ttc_cull_keeps_pairs_at_the_edge_of_reach(cull):
-    """Two agents whose centres pass exactly one reach sum apart (and a hair closer / further)."""
+def test_pair_frame_ttc_at_the_edge_of_reach_equals_the_reference():
+    """Two agents whose centres pass exactly one reach sum apart (and a hair closer / further):
+    the loop's centre test keeps and drops the same entries as the numpy one."""
 
     reach = math.hypot(4.5, 1.8)  # sum of the two half diagonals
     cfg = ConflictConfig()
@@ -270,17 +261,13 @@ def test_pair_frame_ttc_cull_keeps_pairs_at_the_edge_of_reach(cull):
                                             math.pi + 0 * t)])
         i, j = _all_pairs(2)
         assert np.array_equal(pair_frame_ttc(tracks, i, j, cfg), pair_frame_ttc_reference(tracks, i, j, cfg))
-        sl = slice(H, H + F)
-        kept = _boxes_may_meet(tracks.x[:, sl], tracks.y[:, sl], tracks.vx[:, sl], tracks.vy[:, sl],
-                               tracks.valid[:, sl], np.full(2, reach / 2), i, j, cfg.ttc_horizon_s)
-        assert kept[0] == (gap <= reach * (1 + 1e-6))  # kept up to the reach (plus margin), culled beyond
 
 
-def test_pair_frame_ttc_cull_with_unobserved_and_nan_frames(cull):
+def test_pair_frame_ttc_with_unobserved_and_nan_frames():
 
     tracks = _random_tracks(7, 10)
     tracks.valid[3, H:] = False  # never observed in the future
-    tracks.x[4, H + 5] = np.nan  # a NaN where observed keeps the pair (no cull on NaN)
+    tracks.x[4, H + 5] = np.nan  # a NaN where observed: that frame reads inf, as in numpy
     tracks.x[5, H + 2:] = np.nan
     tracks.valid[5, H + 2:] = False  # NaN only where unobserved: ignored like the reference
     i, j = _all_pairs(10)
@@ -290,7 +277,7 @@ def test_pair_frame_ttc_cull_with_unobserved_and_nan_frames(cull):
     assert np.array_equal(fast, ref)
 
 
-def test_pair_frame_ttc_equals_the_reference_on_real_windows(gl_recording_path, cull):
+def test_pair_frame_ttc_equals_the_reference_on_real_windows(gl_recording_path):
     from risk_labels.recordings import load_recording
 
     rec = load_recording(gl_recording_path)
@@ -301,3 +288,26 @@ def test_pair_frame_ttc_equals_the_reference_on_real_windows(gl_recording_path, 
         assert np.array_equal(pair_frame_ttc(tracks, i, j, cfg), ref)
         closing += int(np.isfinite(ref).any())
     assert closing >= 5
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_pair_pet_equals_the_numpy_reference_on_random_windows(seed):
+    tracks = _random_tracks(300 + seed, 12)
+    tracks.valid[2, ::3] = False  # unobserved frames are skipped alike
+    i, j = _all_pairs(12)
+    fast, ref = pair_pet(tracks, i, j), pair_pet_reference(tracks, i, j)
+    assert np.array_equal(fast, ref)
+    assert np.isfinite(ref).any() and not np.isfinite(ref).all()  # overlapping and never-overlapping pairs
+
+
+def test_pair_pet_equals_the_reference_on_real_windows(gl_recording_path):
+    from risk_labels.recordings import load_recording
+
+    rec = load_recording(gl_recording_path)
+    overlapping = 0
+    for tracks in _real_windows(rec, max_agents=20):
+        i, j = _all_pairs(len(tracks.agent_ids))
+        ref = pair_pet_reference(tracks, i, j)
+        assert np.array_equal(pair_pet(tracks, i, j), ref)
+        overlapping += int(np.isfinite(ref).any())
+    assert overlapping >= 3

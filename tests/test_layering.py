@@ -27,6 +27,7 @@ SERVICE_MAY_IMPORT = {
     "risk_labels.types", "risk_labels.config", "risk_labels.cli_common",
     "model.fusion",  # the fused screening score: numpy, and what it imports is numpy-only too
     "model.onnx_io",  # opening an exported model: onnxruntime + numpy, no torch or onnx package
+    "risk_labels.pair_kernels",  # the decoder's compiled pair loops (numba + numpy), warmed up at start
 }
 PRODUCTION = ("risk_labels", "model", "training", "service", "riskscreen")
 

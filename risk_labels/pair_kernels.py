@@ -1,0 +1,197 @@
+"""Compiled (numba) loops over agent pairs for the conflict rule: per-frame box TTC and observed PET.
+
+Why compiled: the rule is evaluated per (pair, frame) with a cheap test that rejects most entries
+and an exact box test on the few survivors. Vectorised numpy pays a pass over every entry per
+operation (a few dozen passes) and a gather per survivor; the service decodes small batches
+(a few segments, tens of pairs), where those passes are mostly call overhead. A loop that stops
+at the first failed test does the same arithmetic once per entry, without the GIL.
+
+The arithmetic is the vectorised code's, operation for operation and in the same order
+(IEEE double, no fast-math, no fused multiply-add), so results equal the numpy kernels bit for
+bit; `tests/test_pair_kernels.py` checks that against them on random and real windows. The
+numpy forms they replaced live on as oracles in `tests/fast_path_reference.py`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+REACH_REL_SLACK = 1e-9  # the centre cull keeps pairs within (1 + slack) r^2 + slack of touching
+REACH_ABS_SLACK = 1e-9  # m^2
+MIN_REL_SPEED_SQ = 1e-12  # (m/s)^2, floor of |dv|^2 in the closest-approach time
+PARALLEL_SLACK_RAD = 1e-12  # headings this close to the sideswipe limit count as parallel
+
+_JIT = dict(nogil=True, fastmath=False, error_model="numpy")
+
+
+def _compiled(fn):
+    """numba.njit with the machine code cached on disk (NUMBA_CACHE_DIR, else next to this file or
+    in the user's cache folder), or compiled once per process (about 1.5 s) where none of those is
+    writable: a read-only container must still start."""
+    try:
+        return numba.njit(cache=True, **_JIT)(fn)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return numba.njit(cache=False, **_JIT)(fn)
+
+
+@_compiled
+def _wrap(a: float) -> float:
+    """(a + pi) mod 2 pi - pi with numpy's floor-mod sign rule (numba's % on floats follows Python)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@_compiled
+def _axis_interval(p: float, s: float, r: float, enter: float, leave: float):
+    """Intersect [enter, leave] with {t : -r <= p + t s <= r} (one separating axis)."""
+    if s != 0.0:
+        t1 = (-r - p) / s
+        t2 = (r - p) / s
+        lo = t1 if t1 < t2 else t2  # np.minimum / np.maximum on finite values
+        hi = t2 if t1 < t2 else t1
+    elif -r <= p <= r:
+        lo, hi = -math.inf, math.inf
+    else:
+        lo, hi = math.inf, -math.inf
+    return (lo if lo > enter else enter), (hi if hi < leave else leave)
+
+
+@_compiled
+def box_ttc(dx, dy, wx, wy, c1, s1, hl1, hw1, c2, s2, hl2, hw2, horizon) -> float:
+    """`geometry.ttc_boxes` of one pair: first contact time of box 2 moving at (wx, wy) relative
+    to box 1, offset (dx, dy) from it; inf when none within the horizon (and for NaN input, where
+    numpy's NaN-propagating min / max end the same way)."""
+    if math.isnan(dx + dy + wx + wy + c1 + s1 + c2 + s2):
+        return math.inf
+    cd = abs(c1 * c2 + s1 * s2)
+    sd = abs(s2 * c1 - c2 * s1)
+    enter, leave = -math.inf, math.inf
+    enter, leave = _axis_interval(dx * c1 + dy * s1, wx * c1 + wy * s1, hl1 + hl2 * cd + hw2 * sd,
+                                  enter, leave)
+    enter, leave = _axis_interval(dx * -s1 + dy * c1, wx * -s1 + wy * c1, hw1 + hl2 * sd + hw2 * cd,
+                                  enter, leave)
+    enter, leave = _axis_interval(dx * c2 + dy * s2, wx * c2 + wy * s2, hl2 + hl1 * cd + hw1 * sd,
+                                  enter, leave)
+    enter, leave = _axis_interval(dx * -s2 + dy * c2, wx * -s2 + wy * c2, hw2 + hl1 * sd + hw1 * cd,
+                                  enter, leave)
+    first = enter if enter > 0.0 else 0.0
+    if first <= leave and first <= horizon:
+        return first
+    return math.inf
+
+
+@_compiled
+def pair_frame_ttc_loop(x, y, vx, vy, psi, valid, length, width, i, j, first, horizon, parallel_rad, out):
+    """Fill out (P, T - first) with each pair's box TTC at each frame from `first` on (inf stays
+    where the rule skips it).
+
+    Per entry: both observed; centres' closest approach within the horizon no further than the
+    two circumradii; not a parallel sideswipe; then the exact box TTC (`conflict_rule.pair_frame_ttc`).
+    """
+    n_frames = x.shape[1]
+    for p in range(i.shape[0]):
+        a, b = i[p], j[p]
+        reach = math.hypot(length[a], width[a]) / 2 + math.hypot(length[b], width[b]) / 2
+        r2 = reach * reach * (1.0 + REACH_REL_SLACK) + REACH_ABS_SLACK
+        for f in range(first, n_frames):
+            if not (valid[a, f] and valid[b, f]):
+                continue
+            dx, dy = x[b, f] - x[a, f], y[b, f] - y[a, f]
+            dvx, dvy = vx[b, f] - vx[a, f], vy[b, f] - vy[a, f]
+            dv2 = dvx * dvx + dvy * dvy
+            if not dv2 >= MIN_REL_SPEED_SQ:  # np.maximum keeps NaN
+                dv2 = MIN_REL_SPEED_SQ if dv2 == dv2 else dv2
+            t = -(dx * dvx + dy * dvy) / dv2
+            t = min(max(t, 0.0), horizon) if t == t else t
+            cx, cy = dvx * t + dx, dvy * t + dy
+            if not cx * cx + cy * cy <= r2:
+                continue
+            pa, pb = psi[a, f], psi[b, f]
+            dpsi = abs(_wrap(pa - pb))
+            sa, ca, sb, cb = math.sin(pa), math.cos(pa), math.sin(pb), math.cos(pb)
+            mean = math.atan2(sa + sb, ca + cb)
+            lateral = abs(-dx * math.sin(mean) + dy * math.cos(mean))
+            if dpsi <= parallel_rad + PARALLEL_SLACK_RAD and lateral >= (width[a] + width[b]) / 2:
+                continue
+            out[p, f - first] = box_ttc(dx, dy, dvx, dvy, ca, sa, 0.5 * length[a], 0.5 * width[a],
+                                cb, sb, 0.5 * length[b], 0.5 * width[b], horizon)
+
+
+@_compiled
+def boxes_overlap(dx, dy, c1, s1, hl1, hw1, c2, s2, hl2, hw2) -> bool:
+    """`geometry.box_overlap` of one pair (closed boxes; (dx, dy) = centre 2 - centre 1)."""
+    cd = abs(c1 * c2 + s1 * s2)
+    sd = abs(s2 * c1 - c2 * s1)
+    if abs(dx * c1 + dy * s1) > hl1 + hl2 * cd + hw2 * sd:
+        return False
+    if abs(-dx * s1 + dy * c1) > hw1 + hl2 * sd + hw2 * cd:
+        return False
+    if abs(dx * c2 + dy * s2) > hl2 + hl1 * cd + hw1 * sd:
+        return False
+    return not abs(-dx * s2 + dy * c2) > hw2 + hl1 * sd + hw1 * cd
+
+
+@_compiled
+def pair_pet_loop(x, y, psi, valid, length, width, i, j, dt, out):
+    """Fill out (P,) with each pair's observed PET: min |fa - fb| dt over frames whose boxes overlap
+    (inf stays where none do). Centres further apart than the two half-diagonals are skipped
+    (`conflict_rule.pair_pet`)."""
+    n_frames = x.shape[1]
+    for p in range(i.shape[0]):
+        a, b = i[p], j[p]
+        reach = math.hypot(length[a], width[a]) / 2 + math.hypot(length[b], width[b]) / 2
+        hla, hwa, hlb, hwb = 0.5 * length[a], 0.5 * width[a], 0.5 * length[b], 0.5 * width[b]
+        best = -1
+        for fa in range(n_frames):
+            if not valid[a, fa]:
+                continue
+            ca, sa = math.cos(psi[a, fa]), math.sin(psi[a, fa])
+            for fb in range(n_frames):
+                gap = fa - fb if fa >= fb else fb - fa
+                if not valid[b, fb] or (best >= 0 and gap >= best):
+                    continue
+                ddx, ddy = x[a, fa] - x[b, fb], y[a, fa] - y[b, fb]
+                if not ddx * ddx + ddy * ddy <= reach * reach:
+                    continue
+                if boxes_overlap(x[b, fb] - x[a, fa], y[b, fb] - y[a, fa], ca, sa, hla, hwa,
+                                 math.cos(psi[b, fb]), math.sin(psi[b, fb]), hlb, hwb):
+                    best = gap
+        if best >= 0:
+            out[p] = best * dt
+
+
+def pair_frame_ttc(x, y, vx, vy, psi, valid, length, width, i, j, first: int, horizon: float,
+                   parallel_heading_deg: float) -> np.ndarray:
+    """(P, T - first) per-frame box TTC of pairs (i, j) over frames first.. (see `pair_frame_ttc_loop`)."""
+    i, j = _i64(i, j)
+    out = np.full((i.size, max(np.shape(x)[1] - first, 0)), np.inf)
+    pair_frame_ttc_loop(*_f64(x, y, vx, vy, psi), np.ascontiguousarray(valid, dtype=np.bool_),
+                        *_f64(length, width), i, j, int(first), float(horizon),
+                        math.radians(parallel_heading_deg), out)
+    return out
+
+
+def pair_pet(x, y, psi, valid, length, width, i, j, dt: float) -> np.ndarray:
+    """(P,) observed PET (s) of pairs (i, j) over all given frames (see `pair_pet_loop`)."""
+    out = np.full(np.asarray(i).shape, np.inf)
+    pair_pet_loop(*_f64(x, y, psi), np.ascontiguousarray(valid, dtype=np.bool_), *_f64(length, width),
+                  *_i64(i, j), float(dt), out)
+    return out
+
+
+def _f64(*arrays) -> list[np.ndarray]:
+    return [np.ascontiguousarray(a, dtype=np.float64) for a in arrays]
+
+
+def _i64(*arrays) -> list[np.ndarray]:
+    return [np.ascontiguousarray(a, dtype=np.int64).reshape(-1) for a in arrays]
+
+
+def warm_up() -> None:
+    """Compile (or load from the disk cache) both loops now, so that no request pays for it."""
+    x = np.array([[0.0, 1.0], [3.0, 2.0]])
+    valid, size, i, j = np.ones(x.shape, bool), np.array([4.5, 4.5]), np.array([0]), np.array([1])
+    pair_frame_ttc(x, x, x, x, x, valid, size, size, i, j, 1, 4.0, 1.0)
+    pair_pet(x, x, x, valid, size, size, i, j, 0.1)
