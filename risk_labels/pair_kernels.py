@@ -8,7 +8,7 @@ at the first failed test does the same arithmetic once per entry, without the GI
 
 The arithmetic is the vectorised code's, operation for operation and in the same order
 (IEEE double, no fast-math, no fused multiply-add), so results equal the numpy kernels bit for
-bit; `tests/test_pair_kernels.py` checks that against them on random and real windows. The
+bit; `tests/test_conflicts.py` checks that against them on random and real windows. The
 numpy forms they replaced live on as oracles in `tests/fast_path_reference.py`.
 """
 

@@ -19,7 +19,7 @@ SERVE_HELP = """Serve the predictor over HTTP (POST /score, /docs) and gRPC (ris
 With no arguments it serves the bundled model on 127.0.0.1:8000 (HTTP) and :50051 (gRPC).
 Every option can also be set by an environment variable (shown with each option); the command
 line wins over the environment, which wins over --config (a TOML file of the same keys).
-List-valued options take comma-separated values, e.g. --agent-buckets 8,16,32.
+List-valued options take comma-separated values, e.g. --agent-buckets 8,12,16,24,32.
 """
 
 

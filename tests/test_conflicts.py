@@ -311,3 +311,35 @@ def test_pair_pet_equals_the_reference_on_real_windows(gl_recording_path):
         assert np.array_equal(pair_pet(tracks, i, j), ref)
         overlapping += int(np.isfinite(ref).any())
     assert overlapping >= 3
+
+
+def test_pair_loops_compile_without_a_writable_cache(monkeypatch):
+    """Where numba finds no cache folder it can write (a read-only container), the loops are
+    compiled per process instead of failing the import, and give the same answers."""
+    import importlib
+
+    import numba
+
+    import risk_labels.pair_kernels as kernels
+
+    real_njit = numba.njit
+
+    def njit(*args, cache=False, **kw):
+        if cache:
+            raise RuntimeError("cannot cache function 'x': no locator available for file 'y'")
+        return real_njit(*args, **kw)
+
+    monkeypatch.setattr(numba, "njit", njit)
+    uncached = importlib.reload(kernels)
+    try:
+        from numba.core.caching import NullCache
+
+        assert isinstance(uncached.pair_pet_loop._cache, NullCache)  # compiled, not cached
+        tracks = _random_tracks(3, 6)
+        i, j = _all_pairs(6)
+        assert np.array_equal(pair_frame_ttc(tracks, i, j, ConflictConfig()),
+                              pair_frame_ttc_reference(tracks, i, j, ConflictConfig()))
+        assert np.array_equal(pair_pet(tracks, i, j), pair_pet_reference(tracks, i, j))
+    finally:
+        monkeypatch.undo()
+        importlib.reload(kernels)
