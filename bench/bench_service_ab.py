@@ -1,0 +1,121 @@
+"""This checkout's server against another tree's, side by side in the same run: segments/s and
+server CPU per segment under the same closed loops; prints figures, asserts nothing.
+
+    git worktree add /tmp/rs-base <commit>
+    python bench/bench_service_ab.py --reference-src /tmp/rs-base [--model M.onnx] [--clients 1,8]
+        [--also "--agent-buckets 8,16,32"] [--seconds 3] [--repeats 3]
+
+Servers: the reference tree's `python -m service serve`, this checkout's, and optionally this
+checkout's with extra options (`--also`, to tell one change from another), all started at once
+and loaded in turn, run by run (the order reversed every other repeat), so that a change in the
+machine's speed falls on all alike. Loads: wrk (HTTP) and h2load (gRPC) when installed, sending
+the median-sized real segment, else bench_service's Python client over all the segments. Prints
+medians over `--repeats` and each server's ratio to the reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import shlex
+import statistics
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE.parent / "tests"))
+sys.path.insert(0, str(HERE))
+
+import bench_service  # noqa: E402 - after the path set-up
+
+
+def start(tree: Path, model: Path, extra: list[str]) -> bench_service.Server:
+    """A server run from `tree` (bench_service.Server runs `python -m service` in its REPO)."""
+    saved = bench_service.REPO
+    bench_service.REPO = tree
+    try:
+        return bench_service.Server(model, extra)
+    finally:
+        bench_service.REPO = saved
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--reference-src", type=Path, required=True, help="the other tree (a git worktree)")
+    ap.add_argument("--model", help="ONNX model (default: the tiny untrained test network)")
+    ap.add_argument("--recording", default=str(bench_service.DEFAULT_RECORDING))
+    ap.add_argument("--segments", type=int, default=64)
+    ap.add_argument("--clients", default="1,8", help="closed-loop client counts")
+    ap.add_argument("--protocols", default="grpc,http")
+    ap.add_argument("--also", default="", help="a third server: this checkout with these serve options")
+    ap.add_argument("--seconds", type=float, default=3.0, help="length of each run")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--load-generator", choices=("auto", "native", "python"), default="auto")
+    args = ap.parse_args()
+
+    from service_support import real_segments
+
+    if not (args.reference_src / "service" / "__main__.py").is_file():
+        ap.error(f"--reference-src {args.reference_src}: not a riskscreen tree (no service/__main__.py)")
+    model = Path(args.model) if args.model else bench_service.pick_tiny()
+    segments = real_segments(Path(args.recording), args.segments)
+    native = args.load_generator == "native" or (args.load_generator == "auto"
+                                                  and bench_service.NativeLoad.available())
+    if args.load_generator == "native" and not bench_service.NativeLoad.available():
+        ap.error("--load-generator native needs wrk and h2load (apt-get install -y wrk nghttp2-client)")
+    median_segment = sorted(segments, key=lambda s: len(s["agents"]))[len(segments) // 2]
+    load = bench_service.NativeLoad(median_segment) if native else None
+    setups = {"reference": (args.reference_src, []), "this checkout": (HERE.parent, [])}
+    if args.also:
+        setups[f"this checkout {args.also}"] = (HERE.parent, shlex.split(args.also))
+    servers = {name: start(tree, model, extra) for name, (tree, extra) in setups.items()}
+    clients = [int(c) for c in args.clients.split(",")]
+    protocols = args.protocols.split(",")
+    runs: dict[tuple[str, int, str], list[dict[str, float]]] = {}
+    try:
+        for server in servers.values():
+            server.wait_ready()
+        print(f"model {model.name}, {'wrk / h2load, the median segment' if native else 'Python client'}, "
+              f"{args.repeats} x {args.seconds:g} s per cell; start {time.strftime('%H:%M:%S')}", flush=True)
+        for rep in range(args.repeats):
+            order = list(servers) if rep % 2 == 0 else list(servers)[::-1]
+            for protocol in protocols:
+                for c in clients:
+                    for name in order:
+                        if load is not None:
+                            r = load.run(protocol, servers[name], c, args.seconds)
+                        else:
+                            r = asyncio.run(bench_service.run_level(protocol, servers[name], segments, c,
+                                                                    10**9, args.seconds))
+                        runs.setdefault((protocol, c, name), []).append(r)
+            print(f"  repeat {rep + 1} of {args.repeats} done {time.strftime('%H:%M:%S')}", flush=True)
+    finally:
+        for server in servers.values():
+            server.stop()
+        if load is not None:
+            load.close()
+    print_table(runs, servers, protocols, clients)
+
+
+def print_table(runs, servers, protocols, clients) -> None:
+    def med(rs, key):
+        return statistics.median(r[key] for r in rs)
+
+    print("\n| protocol | clients | server | segments/s | vs reference | server CPU ms/seg | vs reference "
+          "| p50 ms | padding |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for protocol in protocols:
+        for c in clients:
+            ref = runs[(protocol, c, "reference")]
+            for name in servers:
+                rs = runs[(protocol, c, name)]
+                print(f"| {protocol} | {c} | {name} | {med(rs, 'throughput'):.1f} | "
+                      f"{med(rs, 'throughput') / med(ref, 'throughput'):.2f} | {med(rs, 'cpu_ms'):.2f} | "
+                      f"{med(rs, 'cpu_ms') / med(ref, 'cpu_ms'):.2f} | {med(rs, 'p50_ms'):.1f} | "
+                      f"{med(rs, 'padding'):.0f}% |")
+
+
+if __name__ == "__main__":
+    main()
