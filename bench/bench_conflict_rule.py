@@ -84,7 +84,8 @@ def main() -> None:
                 fn(w, cfg)
             times[name].append(1000 * (time.process_time() - t0) / len(wins))
     agents = [len(w.agent_ids) for w in wins]
-    print(f"{args.recording.parent.name}/{args.recording.name}: {len(wins)} windows, agents median {statistics.median(agents):.0f} "
+    print(f"{args.recording.parent.name}/{args.recording.name}: {len(wins)} windows, "
+          f"agents median {statistics.median(agents):.0f} "
           f"(max {max(agents)}), {sum(r.label for r in fast)} conflicts; "
           f"compiled == numpy on every window: {same}")
     c, n = statistics.median(times["compiled"]), statistics.median(times["numpy"])

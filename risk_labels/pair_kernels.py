@@ -165,7 +165,8 @@ def pair_pet_loop(x, y, psi, valid, length, width, i, j, dt, out):
 def pair_frame_ttc(x, y, vx, vy, psi, valid, length, width, i, j, first: int, horizon: float,
                    parallel_heading_deg: float) -> np.ndarray:
     """(P, T - first) per-frame box TTC of pairs (i, j) over frames first.. (see `pair_frame_ttc_loop`)."""
-    i, j = _i64(i, j)
+    _check_shapes((x, y, vx, vy, psi, valid), (length, width))
+    i, j = _checked_pairs(i, j, np.shape(x)[0])
     out = np.full((i.size, max(np.shape(x)[1] - first, 0)), np.inf)
     pair_frame_ttc_loop(*_f64(x, y, vx, vy, psi), np.ascontiguousarray(valid, dtype=np.bool_),
                         *_f64(length, width), i, j, int(first), float(horizon),
@@ -175,10 +176,32 @@ def pair_frame_ttc(x, y, vx, vy, psi, valid, length, width, i, j, first: int, ho
 
 def pair_pet(x, y, psi, valid, length, width, i, j, dt: float) -> np.ndarray:
     """(P,) observed PET (s) of pairs (i, j) over all given frames (see `pair_pet_loop`)."""
-    out = np.full(np.asarray(i).shape, np.inf)
+    _check_shapes((x, y, psi, valid), (length, width))
+    i, j = _checked_pairs(i, j, np.shape(x)[0])
+    out = np.full(i.shape, np.inf)
     pair_pet_loop(*_f64(x, y, psi), np.ascontiguousarray(valid, dtype=np.bool_), *_f64(length, width),
-                  *_i64(i, j), float(dt), out)
+                  i, j, float(dt), out)
     return out
+
+
+def _check_shapes(per_frame, per_agent) -> None:
+    """(N, T) state arrays and (N,) sizes of one agent set (the loops index them unchecked)."""
+    shape = np.shape(per_frame[0])
+    if len(shape) != 2 or any(np.shape(a) != shape for a in per_frame) or any(
+            np.shape(a) != shape[:1] for a in per_agent):
+        raise ValueError(f"pair loops need (N, T) states and (N,) sizes of one agent set, got "
+                         f"{[np.shape(a) for a in per_frame]} and {[np.shape(a) for a in per_agent]}")
+
+
+def _checked_pairs(i, j, n_agents: int) -> tuple[np.ndarray, np.ndarray]:
+    """i, j as int64 vectors of agent rows in range: the loops do not bounds-check (an index
+    out of range would read stray memory instead of raising as numpy does)."""
+    i, j = _i64(i, j)
+    if i.shape != j.shape:
+        raise ValueError(f"pair index arrays differ in length: {i.size} and {j.size}")
+    if i.size and (min(i.min(), j.min()) < 0 or max(i.max(), j.max()) >= n_agents):
+        raise IndexError(f"pair indices outside 0..{n_agents - 1}")
+    return i, j
 
 
 def _f64(*arrays) -> list[np.ndarray]:

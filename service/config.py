@@ -64,7 +64,9 @@ class ServiceConfig:
     max_points_per_polyline: int = _knob(1024, "points per sent polyline")
     max_payload_bytes: int = _knob(8 * 1024 * 1024, "largest HTTP body or gRPC message accepted, bytes")
     max_stream_in_flight: int = _knob(256, "segments of one gRPC stream being scored at once (backpressure)")
-    agent_buckets: tuple[int, ...] = _knob((8, 12, 16, 24, 32), "padded agent counts N (the model's max is added)")
+    agent_buckets: tuple[int, ...] = _knob(
+        (8, 12, 16, 24, 32), "padded agent counts N (the model's max is added)"
+    )
     polyline_buckets: tuple[int, ...] = _knob((16, 64), "padded polyline counts M (the model's max is added)")
     batch_buckets: tuple[int, ...] = _knob(
         (1, 2, 4, 8, 16, 32), "batch sizes B a batch is cut to (max_batch_segments is added)"

@@ -183,5 +183,6 @@ def test_usage_lines_name_the_arguments_plainly(command, usage):
 def test_serve_help_shows_the_defaults():
     out = " ".join(runner.invoke(app, ["serve", "--help"]).output.replace("│", " ").split())
     for text in ("(default: 8000; env RISKSCREEN_HTTP_PORT)", "(default: 50051;", "(default: 64;",
-                 "(default: 8,12,16,24,32;", "(default: true; env RISKSCREEN_WARMUP)", "(default: 127.0.0.1;"):
+                 "(default: 8,12,16,24,32;", "(default: true; env RISKSCREEN_WARMUP)",
+                 "(default: 127.0.0.1;"):
         assert text in out, text

@@ -343,3 +343,22 @@ def test_pair_loops_compile_without_a_writable_cache(monkeypatch):
     finally:
         monkeypatch.undo()
         importlib.reload(kernels)
+
+
+def test_pair_loops_refuse_indices_and_shapes_they_would_read_past():
+    """The compiled loops index without bounds checks, so their wrappers check first (numpy
+    raised IndexError here; a loop would have read stray memory)."""
+    import risk_labels.pair_kernels as kernels
+
+    tracks = _random_tracks(4, 3)
+    args = (tracks.x, tracks.y, tracks.vx, tracks.vy, tracks.psi, tracks.valid, tracks.length, tracks.width)
+    for i, j in (([0], [3]), ([-1], [1]), ([0, 1], [2])):
+        with pytest.raises((IndexError, ValueError)):
+            kernels.pair_frame_ttc(*args, np.array(i), np.array(j), H, 4.0, 1.0)
+        with pytest.raises((IndexError, ValueError)):
+            kernels.pair_pet(tracks.x, tracks.y, tracks.psi, tracks.valid, tracks.length, tracks.width,
+                             np.array(i), np.array(j), DT)
+    with pytest.raises(ValueError, match="one agent set"):
+        kernels.pair_frame_ttc(*args[:6], tracks.length[:2], tracks.width, np.array([0]), np.array([1]), H,
+                               4.0, 1.0)
+    assert kernels.pair_frame_ttc(*args, np.array([0]), np.array([2]), H, 4.0, 1.0).shape == (1, F)
