@@ -389,6 +389,7 @@ async def run_open(
 
 
 NATIVE_TOOLS = {"http": "wrk", "grpc": "h2load"}
+OPEN_LOOP_CLIENTS = 16  # connections of the native open loop (each far below one request in flight)
 GRPC_SCORE_PATH = "/riskscreen.v1.RiskScorer/Score"
 
 
@@ -427,18 +428,47 @@ class NativeLoad:
                 "-H", "content-type: application/grpc", "-H", "te: trailers", f"--log-file={log}",
                 f"http://127.0.0.1:{server.grpc_port}{GRPC_SCORE_PATH}"]
 
+    def _open_command(self, protocol: str, server: Server, rate: float, seconds: float,
+                      log: Path) -> list[str]:
+        """h2load at a fixed request rate: OPEN_LOOP_CLIENTS connections, each sending rate / clients
+        requests per second, opened one every 1 / rate seconds so that their schedules interleave
+        (all opened at once, they would send in bursts of OPEN_LOOP_CLIENTS); HTTP/1.1 for HTTP
+        (one request in flight per connection with -d), h2c for gRPC. -r excludes -D, so the run is
+        bounded by its request count, rate x seconds."""
+        per_client = max(rate / OPEN_LOOP_CLIENTS, 0.01)
+        requests = max(OPEN_LOOP_CLIENTS, int(rate * seconds))
+        stagger_ms = max(1, round(1000.0 / rate))
+        common = ["h2load", f"-c{OPEN_LOOP_CLIENTS}", "-m1", f"--rps={per_client:.3f}", f"-n{requests}",
+                  "-r1", f"--rate-period={stagger_ms}ms", f"--log-file={log}"]
+        if protocol == "http":
+            return [*common, "--h1", "-d", str(self.dir / "score.json"),
+                    "-H", "content-type: application/json", f"http://127.0.0.1:{server.http_port}/score"]
+        return [*common, "-d", str(self.dir / "score.grpc"), "-H", "content-type: application/grpc",
+                "-H", "te: trailers", f"http://127.0.0.1:{server.grpc_port}{GRPC_SCORE_PATH}"]
+
     def run(self, protocol: str, server: Server, clients: int, seconds: float) -> dict[str, float]:
+        """A closed loop of `clients` (wrk for HTTP, h2load for gRPC)."""
+        return self._measure(protocol, server, clients, seconds, rate=None)
+
+    def run_open(self, protocol: str, server: Server, rate: float, seconds: float) -> dict[str, float]:
+        """An open loop at `rate` requests per second (h2load --rps for both protocols)."""
+        return self._measure(protocol, server, OPEN_LOOP_CLIENTS, seconds, rate=rate)
+
+    def _measure(self, protocol: str, server: Server, clients: int, seconds: float,
+                 rate: float | None) -> dict[str, float]:
         log = self.dir / "h2load.log"
         warm = self._command(protocol, server, min(clients, 4), 1, log)
         subprocess.run(warm, capture_output=True, text=True, check=True, timeout=120)
         log.unlink(missing_ok=True)  # h2load appends to its log
+        command = (self._command(protocol, server, clients, seconds, log) if rate is None
+                   else self._open_command(protocol, server, rate, seconds, log))
         before, cpu0 = server.stats(), server.cpu_seconds()
-        out = subprocess.run(self._command(protocol, server, clients, seconds, log), capture_output=True,
-                             text=True, check=True, timeout=seconds + 120).stdout
+        out = subprocess.run(command, capture_output=True, text=True, check=True,
+                             timeout=seconds + 120).stdout
         cpu = server.cpu_seconds() - cpu0
         after = server.stats()
         failed = after[f"failed_{protocol}"] - before[f"failed_{protocol}"]
-        if protocol == "http":
+        if protocol == "http" and rate is None:
             done, wall, p50, p99, errors = _parse_wrk(out)
         else:
             done, wall, p50, p99, errors = _parse_h2load(out, log)
@@ -665,10 +695,10 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
                     measured[(name, protocol, c)] = row
                     _print_row(row)
             if "on" in servers and "half-load" not in skip:
-                h = _half_load(args, servers["on"], protocol, segments, max(levels))
-                half.append(h)
-                print(f"  {protocol} open loop at {h['rate']:.1f} seg/s (half peak): "
-                      f"p50 {h['p50_ms']:.1f} ms, p99 {h['p99_ms']:.1f} ms", flush=True)
+                for h in _half_load(args, servers["on"], protocol, segments, max(levels)):
+                    half.append(h)
+                    print(f"  {protocol} open loop at {h['rate']:.1f} seg/s (half peak, {h['arrivals']}): "
+                          f"p50 {h['p50_ms']:.1f} ms, p99 {h['p99_ms']:.1f} ms", flush=True)
     finally:
         for server in servers.values():
             server.stop()
@@ -696,18 +726,34 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
                 server.stop()
 
 
-def _half_load(args, server: Server, protocol: str, segments: list[dict], clients: int) -> dict[str, float]:
-    """p50/p99 of an open loop at half the peak, the peak measured right before each open loop (a
+ARRIVALS_POISSON = "Poisson, this process"
+ARRIVALS_FIXED = f"fixed rate, h2load x {OPEN_LOOP_CLIENTS}"
+
+
+def _half_load(args, server: Server, protocol: str, segments: list[dict], clients: int) -> list[dict]:
+    """p50/p99 of open loops at half the peak, the peak measured right before each open loop (a
     closed loop of `clients`), so that a change in the machine's speed since the closed-loop rows
-    cannot put "half" near saturation. Medians over --repeats; `rate` is the median rate."""
-    runs, rates = [], []
+    cannot put "half" near saturation. Two arrival processes at the same rate, one after the
+    other: Poisson arrivals from this process's asyncio client (which shares the server's cores),
+    and, with the native load generators, h2load's fixed per-connection rate (little CPU; the
+    spread of wrk2-style benchmarks). Medians over --repeats; `rate` is the median rate."""
+    runs: dict[str, list[dict]] = {ARRIVALS_POISSON: []}
+    if args.native is not None:
+        runs[ARRIVALS_FIXED] = []
+    rates = []
     for _ in range(args.repeats):
         peak = _closed_loop(args, protocol, server, segments, clients)
         rates.append(peak["throughput"] / 2)
-        runs.append(asyncio.run(run_open(protocol, server, segments, rates[-1], args.requests, args.seconds)))
-    h = _median(runs)
-    h.update(protocol=protocol, rate=statistics.median(rates))
-    return h
+        runs[ARRIVALS_POISSON].append(
+            asyncio.run(run_open(protocol, server, segments, rates[-1], args.requests, args.seconds)))
+        if args.native is not None:
+            runs[ARRIVALS_FIXED].append(args.native.run_open(protocol, server, rates[-1], args.seconds))
+    out = []
+    for arrivals, mine in runs.items():
+        h = _median(mine)
+        h.update(protocol=protocol, rate=statistics.median(rates), arrivals=arrivals)
+        out.append(h)
+    return out
 
 
 def _closed_loop(args, protocol: str, server: Server, segments: list[dict], clients: int) -> dict[str, float]:
@@ -759,11 +805,11 @@ def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: 
             print(f"| {p} | {c} | {a:.1f} | {b:.1f} | {a / b:.2f} |")
     if half:
         print()
-        print("| protocol | open-loop rate (half peak, seg/s) | p50 ms | p99 ms | p99 / p50 |")
-        print("|---|---|---|---|---|")
+        print("| protocol | arrivals | open-loop rate (half peak, seg/s) | p50 ms | p99 ms | p99 / p50 |")
+        print("|---|---|---|---|---|---|")
         for h in half:
-            print(f"| {h['protocol']} | {h['rate']:.1f} | {h['p50_ms']:.1f} | {h['p99_ms']:.1f} | "
-                  f"{h['p99_ms'] / h['p50_ms']:.2f} |")
+            print(f"| {h['protocol']} | {h['arrivals']} | {h['rate']:.1f} | {h['p50_ms']:.1f} | "
+                  f"{h['p99_ms']:.1f} | {h['p99_ms'] / h['p50_ms']:.2f} |")
     if workers:
         print()
         c = args.workers_concurrency
@@ -810,10 +856,11 @@ def print_bars(rows: list[dict], half: list[dict], workers: list[dict], workers_
     ]
     print(f"  batching on >= off at every concurrency (lowest on/off): "
           f"{min(onoff) if onoff else float('nan'):.2f} -> {verdict(min(onoff) >= 1.0 if onoff else None)}")
-    tails = [h["p99_ms"] / h["p50_ms"] for h in half]
-    worst = max(tails) if tails else float("nan")
-    print(f"  p99 <= 3 x p50 at half peak load (highest protocol): {worst:.2f}x -> "
-          f"{verdict(worst <= 3.0 if tails else None)}")
+    for arrivals in dict.fromkeys(h["arrivals"] for h in half) or [ARRIVALS_POISSON]:
+        tails = [h["p99_ms"] / h["p50_ms"] for h in half if h["arrivals"] == arrivals]
+        worst = max(tails) if tails else float("nan")
+        print(f"  p99 <= 3 x p50 at half peak load, {arrivals} arrivals (highest protocol): {worst:.2f}x -> "
+              f"{verdict(worst <= 3.0 if tails else None)}")
 
 
 if __name__ == "__main__":
