@@ -22,14 +22,16 @@ everything but the model and the network (HTTP/gRPC framework, JSON/protobuf, va
 queueing, features, decoding; the kernel's loopback work for the server's sockets is in its
 stime too). "server minus pipeline" leaves features and decoding out as well (the protocol and
 service layer alone). Also printed: batching on / off per concurrency, p50/p99 at half the peak
-load (an open loop at half the closed-loop throughput at the highest concurrency, measured right
-before each open loop), and 1 vs 2 workers (`--workers 2`, batching on). Figures are medians of
+load (open loops at half the closed-loop throughput at the highest concurrency, measured right
+before each open loop: Poisson arrivals from this process and, with the native tools, h2load's
+fixed rate over 16 interleaved connections; bench/tail_bound.py gives the floor that Poisson
+arrivals alone set), and 1 vs 2 workers (`--workers 2`, batching on). Figures are medians of
 --repeats runs; the servers compared (on / off, 1 / 2 workers) run side by side and take turns
 run by run. Closed loops come from wrk (HTTP) and h2load (gRPC) when both are installed
 (`apt-get install wrk nghttp2-client`; `--load-generator`), which barely use CPU, each sending
 one real segment (the median-sized one) on every request, and the references then use that
-segment too; otherwise, and for the open loops, from this process (asyncio, cycling through the
-segments). The servers run as separate processes (`python -m service serve`); only loopback
+segment too; otherwise from this process (asyncio, cycling through the segments), as are the
+Poisson open loops. The servers run as separate processes (`python -m service serve`); only loopback
 addresses are used, and every level is bounded in requests and seconds.
 """
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import os
 import signal
 import socket
@@ -63,6 +64,17 @@ def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
     sock.listen(2048)
     sock.setblocking(False)
     return sock
+
+
+def freeze_startup_heap() -> None:
+    """Move everything alive after start-up (modules, numba's and onnxruntime's Python objects, the
+    app) out of the garbage collector's sight, so that its full collections scan only what requests
+    create. Without it, each full collection walked the whole start-up heap: 16 pauses of 86 ms
+    (median; 96 ms max) in 3 x 14 s of load, the cause of HTTP JSON's p99 (its parsed bodies are
+    many small objects, so it triggers collections; protobuf messages are not tracked). Objects of
+    start-up are long-lived anyway; gc.freeze is the documented way to keep them out."""
+    gc.collect()
+    gc.freeze()
 
 
 async def serve(
@@ -155,6 +167,7 @@ async def serve(
             if warm.done():
                 warm.result()
         if not stop.is_set():
+            freeze_startup_heap()
             core.ready = True
             metrics.ready.set(1)
             await set_serving(health_servicer, True)

@@ -35,6 +35,16 @@ def server(model_path):
         yield handle
 
 
+
+def test_the_start_up_heap_is_out_of_the_collectors_sight_once_ready(server):
+    """serve() freezes what start-up left alive (service.server.freeze_startup_heap) before it turns
+    ready, so full collections no longer walk numba's, onnxruntime's and the app's objects (the
+    cause of 86 ms pauses in HTTP's p99). The server runs in this process, so its freeze shows here."""
+    import gc
+
+    assert httpx.get(f"{server.http_url}/v2/health/ready", timeout=10).status_code == 200
+    assert gc.get_freeze_count() > 10_000
+
 @pytest.fixture(scope="module")
 def http(server):
     with HttpClient(server.http_url, timeout_s=30) as c:
