@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import re
@@ -661,6 +662,7 @@ def main() -> None:
     rows: list[dict] = []
     half: list[dict] = []
     workers: list[dict] = []
+    freeze_client_heap()
     try:
         run_phases(
             args, model, segments, reference, settings, on, levels, protocols, skip, rows, half, workers
@@ -671,6 +673,14 @@ def main() -> None:
         if args.native is not None:
             args.native.close()
     print_tables(rows, half, workers, args)
+
+
+def freeze_client_heap() -> None:
+    """Keep this process's start-up objects (numba's, onnxruntime's, the references') out of the
+    garbage collector's full scans, as the server does (service.server.freeze_startup_heap): the
+    asyncio client's latencies must not include its own 50-100 ms collections."""
+    gc.collect()
+    gc.freeze()
 
 
 def run_phases(args, model, segments, reference, settings, on, levels, protocols, skip, rows, half, workers):

@@ -53,6 +53,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each run")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--load-generator", choices=("auto", "native", "python"), default="auto")
+    ap.add_argument("--open-rate", type=float, default=0.0,
+                    help="also open loops at this many segments/s: Poisson arrivals from this process and, "
+                    "with the native tools, h2load's fixed rate (p50 / p99 / p99 over p50)")
     args = ap.parse_args()
 
     from service_support import real_segments
@@ -71,6 +74,7 @@ def main() -> None:
     if args.also:
         setups[f"this checkout {args.also}"] = (HERE.parent, shlex.split(args.also))
     servers = {name: start(tree, model, extra) for name, (tree, extra) in setups.items()}
+    bench_service.freeze_client_heap()
     clients = [int(c) for c in args.clients.split(",")]
     protocols = args.protocols.split(",")
     runs: dict[tuple[str, int, str], list[dict[str, float]]] = {}
@@ -90,6 +94,13 @@ def main() -> None:
                             r = asyncio.run(bench_service.run_level(protocol, servers[name], segments, c,
                                                                     10**9, args.seconds))
                         runs.setdefault((protocol, c, name), []).append(r)
+                for name in order if args.open_rate > 0 else []:
+                    rate = args.open_rate
+                    runs.setdefault((protocol, "Poisson", name), []).append(asyncio.run(
+                        bench_service.run_open(protocol, servers[name], segments, rate, 10**9, args.seconds)))
+                    if load is not None:
+                        runs.setdefault((protocol, "fixed rate", name), []).append(
+                            load.run_open(protocol, servers[name], rate, args.seconds))
             print(f"  repeat {rep + 1} of {args.repeats} done {time.strftime('%H:%M:%S')}", flush=True)
     finally:
         for server in servers.values():
@@ -97,6 +108,22 @@ def main() -> None:
         if load is not None:
             load.close()
     print_table(runs, servers, protocols, clients)
+    if args.open_rate > 0:
+        print_open_table(runs, servers, protocols, args.open_rate)
+
+
+def print_open_table(runs, servers, protocols, rate: float) -> None:
+    print(f"\n| protocol | open loop at {rate:g} seg/s | server | p50 ms | p99 ms | p99 / p50 |")
+    print("|---|---|---|---|---|---|")
+    for protocol in protocols:
+        for arrivals in ("Poisson", "fixed rate"):
+            for name in servers:
+                rs = runs.get((protocol, arrivals, name))
+                if rs:
+                    p50 = statistics.median(r["p50_ms"] for r in rs)
+                    p99 = statistics.median(r["p99_ms"] for r in rs)
+                    ratio = statistics.median(r["p99_ms"] / r["p50_ms"] for r in rs)
+                    print(f"| {protocol} | {arrivals} | {name} | {p50:.1f} | {p99:.1f} | {ratio:.2f} |")
 
 
 def print_table(runs, servers, protocols, clients) -> None:
