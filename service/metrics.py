@@ -6,7 +6,9 @@ all workers (gauges: as each one's multiprocess_mode says)."""
 
 from __future__ import annotations
 
+import gc
 import os
+import time
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
@@ -30,6 +32,7 @@ LATENCY_BUCKETS_S = (
 )
 BATCH_SEGMENT_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 BATCH_AGENT_BUCKETS = (1, 4, 16, 64, 128, 256, 512, 1024, 2048, 4096)
+GC_PAUSE_BUCKETS_S = (0.0001, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25)
 
 
 class Metrics:
@@ -129,6 +132,13 @@ class Metrics:
             ["code"],
             registry=r,
         )
+        self.gc_pause_seconds = Histogram(
+            "riskscreen_gc_pause_seconds",
+            "Seconds each garbage collection held every Python thread of the process, by generation",
+            ["generation"],
+            buckets=GC_PAUSE_BUCKETS_S,
+            registry=r,
+        )
         # the database sink (serve --sink, service/sink.py); zero without one
         self.sink_rows = Counter(
             "riskscreen_sink_rows",
@@ -148,6 +158,10 @@ class Metrics:
             multiprocess_mode="livemin",
         )
 
+    def timing_gc(self) -> GcPauseTimer:
+        """A context in which every garbage collection's pause is observed into gc_pause_seconds."""
+        return GcPauseTimer(self.gc_pause_seconds)
+
     def render(self) -> bytes:
         if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):  # --workers: the sum over all processes
             from prometheus_client import multiprocess
@@ -156,3 +170,27 @@ class Metrics:
             multiprocess.MultiProcessCollector(registry)
             return generate_latest(registry)
         return generate_latest(self.registry)
+
+
+class GcPauseTimer:
+    """A `gc.callbacks` hook, installed while the context is open, that times each collection: a
+    full collection stops every request in the process, and a histogram shows it where a log
+    would not (service.server.freeze_startup_heap keeps those pauses short)."""
+
+    def __init__(self, histogram: Histogram) -> None:
+        self.histogram = histogram
+        self._started = 0.0
+
+    def __call__(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._started = time.perf_counter()
+        else:
+            self.histogram.labels(str(info["generation"])).observe(time.perf_counter() - self._started)
+
+    def __enter__(self) -> GcPauseTimer:
+        gc.callbacks.append(self)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self in gc.callbacks:
+            gc.callbacks.remove(self)

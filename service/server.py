@@ -160,22 +160,23 @@ async def serve(
     if on_started is not None:
         on_started(running)
 
-    try:
-        if cfg.warmup and not stop.is_set():
-            warm = loop.run_in_executor(None, runtime.warm_up)
-            await asyncio.wait({warm, loop.create_task(stop.wait())}, return_when=asyncio.FIRST_COMPLETED)
-            if warm.done():
-                warm.result()
-        if not stop.is_set():
-            freeze_startup_heap()
-            core.ready = True
-            metrics.ready.set(1)
-            await set_serving(health_servicer, True)
-            log_event("ready", provider=runtime.provider, modes=runtime.num_modes, **ident)
-        await stop.wait()
-    finally:
-        await _drain(cfg, core, http, http_task, grpc_server, health_servicer)
-        done.set()
+    with metrics.timing_gc():  # riskscreen_gc_pause_seconds, while this server runs
+        try:
+            if cfg.warmup and not stop.is_set():
+                warm = loop.run_in_executor(None, runtime.warm_up)
+                await asyncio.wait({warm, loop.create_task(stop.wait())}, return_when=asyncio.FIRST_COMPLETED)
+                if warm.done():
+                    warm.result()
+            if not stop.is_set():
+                freeze_startup_heap()
+                core.ready = True
+                metrics.ready.set(1)
+                await set_serving(health_servicer, True)
+                log_event("ready", provider=runtime.provider, modes=runtime.num_modes, **ident)
+            await stop.wait()
+        finally:
+            await _drain(cfg, core, http, http_task, grpc_server, health_servicer)
+            done.set()
 
 
 async def _drain(

@@ -45,6 +45,23 @@ def test_the_start_up_heap_is_out_of_the_collectors_sight_once_ready(server):
     assert httpx.get(f"{server.http_url}/v2/health/ready", timeout=10).status_code == 200
     assert gc.get_freeze_count() > 10_000
 
+
+def test_garbage_collection_pauses_are_measured_while_the_server_runs(server):
+    """riskscreen_gc_pause_seconds{generation}: every collection of the process while a server
+    runs (here a full one forced in this, the server's, process) is timed into the histogram."""
+    import gc
+    import re
+
+    def full_collections() -> float:
+        text = httpx.get(f"{server.http_url}/metrics", timeout=10).text
+        found = re.search(r'^riskscreen_gc_pause_seconds_count\{generation="2"\} (\S+)$', text, re.M)
+        return float(found.group(1)) if found else 0.0
+
+    before = full_collections()
+    gc.collect()
+    gc.collect()
+    assert full_collections() >= before + 2
+
 @pytest.fixture(scope="module")
 def http(server):
     with HttpClient(server.http_url, timeout_s=30) as c:
