@@ -59,23 +59,28 @@ def _axis_interval(p: float, s: float, r: float, enter: float, leave: float):
 
 
 @_compiled
+def _axis_radii(c1, s1, hl1, hw1, c2, s2, hl2, hw2):
+    """The two boxes' summed half-extents along box 1's axes (u1, v1), then box 2's (u2, v2): the
+    separating-axis bounds of `geometry._overlap_cs` and `_contact_interval_cs`."""
+    cd = abs(c1 * c2 + s1 * s2)  # |u1 . u2| = |v1 . v2|
+    sd = abs(s2 * c1 - c2 * s1)  # |u1 . v2| = |v1 . u2|
+    return (hl1 + hl2 * cd + hw2 * sd, hw1 + hl2 * sd + hw2 * cd,
+            hl2 + hl1 * cd + hw1 * sd, hw2 + hl1 * sd + hw1 * cd)
+
+
+@_compiled
 def box_ttc(dx, dy, wx, wy, c1, s1, hl1, hw1, c2, s2, hl2, hw2, horizon) -> float:
     """`geometry.ttc_boxes` of one pair: first contact time of box 2 moving at (wx, wy) relative
     to box 1, offset (dx, dy) from it; inf when none within the horizon (and for NaN input, where
     numpy's NaN-propagating min / max end the same way)."""
     if math.isnan(dx + dy + wx + wy + c1 + s1 + c2 + s2):
         return math.inf
-    cd = abs(c1 * c2 + s1 * s2)
-    sd = abs(s2 * c1 - c2 * s1)
+    ru1, rv1, ru2, rv2 = _axis_radii(c1, s1, hl1, hw1, c2, s2, hl2, hw2)
     enter, leave = -math.inf, math.inf
-    enter, leave = _axis_interval(dx * c1 + dy * s1, wx * c1 + wy * s1, hl1 + hl2 * cd + hw2 * sd,
-                                  enter, leave)
-    enter, leave = _axis_interval(dx * -s1 + dy * c1, wx * -s1 + wy * c1, hw1 + hl2 * sd + hw2 * cd,
-                                  enter, leave)
-    enter, leave = _axis_interval(dx * c2 + dy * s2, wx * c2 + wy * s2, hl2 + hl1 * cd + hw1 * sd,
-                                  enter, leave)
-    enter, leave = _axis_interval(dx * -s2 + dy * c2, wx * -s2 + wy * c2, hw2 + hl1 * sd + hw1 * cd,
-                                  enter, leave)
+    enter, leave = _axis_interval(dx * c1 + dy * s1, wx * c1 + wy * s1, ru1, enter, leave)
+    enter, leave = _axis_interval(dx * -s1 + dy * c1, wx * -s1 + wy * c1, rv1, enter, leave)
+    enter, leave = _axis_interval(dx * c2 + dy * s2, wx * c2 + wy * s2, ru2, enter, leave)
+    enter, leave = _axis_interval(dx * -s2 + dy * c2, wx * -s2 + wy * c2, rv2, enter, leave)
     first = enter if enter > 0.0 else 0.0
     if first <= leave and first <= horizon:
         return first
@@ -101,10 +106,13 @@ def pair_frame_ttc_loop(x, y, vx, vy, psi, valid, length, width, i, j, first, ho
             dx, dy = x[b, f] - x[a, f], y[b, f] - y[a, f]
             dvx, dvy = vx[b, f] - vx[a, f], vy[b, f] - vy[a, f]
             dv2 = dvx * dvx + dvy * dvy
-            if not dv2 >= MIN_REL_SPEED_SQ:  # np.maximum keeps NaN
-                dv2 = MIN_REL_SPEED_SQ if dv2 == dv2 else dv2
+            if dv2 < MIN_REL_SPEED_SQ:  # comparisons are False for NaN, which stays, as in np.maximum
+                dv2 = MIN_REL_SPEED_SQ
             t = -(dx * dvx + dy * dvy) / dv2
-            t = min(max(t, 0.0), horizon) if t == t else t
+            if t < 0.0:  # np.clip(t, 0, horizon), NaN kept
+                t = 0.0
+            elif t > horizon:
+                t = horizon
             cx, cy = dvx * t + dx, dvy * t + dy
             if not cx * cx + cy * cy <= r2:
                 continue
@@ -122,15 +130,9 @@ def pair_frame_ttc_loop(x, y, vx, vy, psi, valid, length, width, i, j, first, ho
 @_compiled
 def boxes_overlap(dx, dy, c1, s1, hl1, hw1, c2, s2, hl2, hw2) -> bool:
     """`geometry.box_overlap` of one pair (closed boxes; (dx, dy) = centre 2 - centre 1)."""
-    cd = abs(c1 * c2 + s1 * s2)
-    sd = abs(s2 * c1 - c2 * s1)
-    if abs(dx * c1 + dy * s1) > hl1 + hl2 * cd + hw2 * sd:
-        return False
-    if abs(-dx * s1 + dy * c1) > hw1 + hl2 * sd + hw2 * cd:
-        return False
-    if abs(dx * c2 + dy * s2) > hl2 + hl1 * cd + hw1 * sd:
-        return False
-    return not abs(-dx * s2 + dy * c2) > hw2 + hl1 * sd + hw1 * cd
+    ru1, rv1, ru2, rv2 = _axis_radii(c1, s1, hl1, hw1, c2, s2, hl2, hw2)
+    return not (abs(dx * c1 + dy * s1) > ru1 or abs(-dx * s1 + dy * c1) > rv1
+                or abs(dx * c2 + dy * s2) > ru2 or abs(-dx * s2 + dy * c2) > rv2)
 
 
 @_compiled
@@ -152,11 +154,11 @@ def pair_pet_loop(x, y, psi, valid, length, width, i, j, dt, out):
                 gap = fa - fb if fa >= fb else fb - fa
                 if not valid[b, fb] or (best >= 0 and gap >= best):
                     continue
-                ddx, ddy = x[a, fa] - x[b, fb], y[a, fa] - y[b, fb]
-                if not ddx * ddx + ddy * ddy <= reach * reach:
+                dx, dy = x[b, fb] - x[a, fa], y[b, fb] - y[a, fa]  # (a - b)^2 = (b - a)^2 exactly
+                if not dx * dx + dy * dy <= reach * reach:
                     continue
-                if boxes_overlap(x[b, fb] - x[a, fa], y[b, fb] - y[a, fa], ca, sa, hla, hwa,
-                                 math.cos(psi[b, fb]), math.sin(psi[b, fb]), hlb, hwb):
+                if boxes_overlap(dx, dy, ca, sa, hla, hwa, math.cos(psi[b, fb]), math.sin(psi[b, fb]),
+                                 hlb, hwb):
                     best = gap
         if best >= 0:
             out[p] = best * dt
