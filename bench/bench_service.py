@@ -93,9 +93,10 @@ class Server:
     """`python -m service serve` with JSON logs in a temp file (ports from its 'listening' or, with
     --workers, 'supervisor' line; ready once every worker logged 'ready')."""
 
-    def __init__(self, model: Path, extra: list[str], workers: int = 1) -> None:
+    def __init__(self, model: Path, extra: list[str], workers: int = 1, repo: Path = REPO) -> None:
+        """`repo`: the tree whose `service` runs (bench_service_ab.py starts another one's)."""
         self.log = tempfile.NamedTemporaryFile("w+", suffix=".log", delete=False)  # noqa: SIM115 - lives with the server
-        env = dict(os.environ, PYTHONPATH=str(REPO))
+        env = dict(os.environ, PYTHONPATH=str(repo))
         self.workers = workers
         self.proc = subprocess.Popen(
             [
@@ -113,7 +114,7 @@ class Server:
                 str(workers),
                 *extra,
             ],
-            cwd=REPO,
+            cwd=repo,
             env=env,
             stdout=self.log,
             stderr=subprocess.STDOUT,
@@ -396,6 +397,30 @@ OPEN_LOOP_CLIENTS = 16  # connections of the native open loop (each far below on
 GRPC_SCORE_PATH = "/riskscreen.v1.RiskScorer/Score"
 
 
+def median_segment(segments: list[dict]) -> dict:
+    """The median-sized segment (by agents; the first of equals), which the native loads send."""
+    return sorted(segments, key=lambda s: len(s["agents"]))[len(segments) // 2]
+
+
+def native_load(choice: str, segments: list[dict]) -> NativeLoad | None:
+    """--load-generator: wrk + h2load sending the median segment ("native", or "auto" when both are
+    installed), or None for this process's asyncio client ("python")."""
+    if choice == "python" or (choice == "auto" and not NativeLoad.available()):
+        return None
+    if not NativeLoad.available():
+        raise SystemExit("--load-generator native needs wrk and h2load (Debian: wrk nghttp2-client)")
+    return NativeLoad(median_segment(segments))
+
+
+def server_buckets(max_batch: int) -> dict:
+    """The shape buckets a server with default settings pads to (what Reference must pad to)."""
+    from service.config import ServiceConfig
+
+    d = ServiceConfig()
+    return {"max_batch": max_batch, "batch": d.batch_buckets, "agents": d.agent_buckets,
+            "polylines": d.polyline_buckets}
+
+
 class NativeLoad:
     """Closed loops from load generators written in C that barely use CPU (the issue's ask: on 2
     cores a Python client takes CPU from the server it measures): wrk for HTTP (a Lua script
@@ -629,13 +654,9 @@ def main() -> None:
 
     segments = real_segments(Path(args.recording), args.segments)
     agents = [len(s["agents"]) for s in segments]
-    args.native = None
-    if args.load_generator == "native" or (args.load_generator == "auto" and NativeLoad.available()):
-        if not NativeLoad.available():
-            raise SystemExit("--load-generator native needs wrk and h2load (Debian: wrk nghttp2-client)")
-        one = segments[int(np.argsort(agents, kind="stable")[len(agents) // 2])]  # the median-sized segment
-        args.native = NativeLoad(one)
-        segments = [one] * len(segments)  # what the references and the open loops use as well
+    args.native = native_load(args.load_generator, segments)
+    if args.native is not None:  # the references and the open loops use its one segment as well
+        segments = [median_segment(segments)] * len(segments)
     generator = "wrk (HTTP) and h2load (gRPC), one segment" if args.native else "this process (asyncio)"
     print(
         f"model {model.name}, {len(segments)} real segments from {Path(args.recording).name} "
@@ -644,15 +665,7 @@ def main() -> None:
         f"{generator}",
         flush=True,
     )
-    from service.config import ServiceConfig
-
-    d = ServiceConfig()  # the server runs with these default buckets too
-    buckets = {
-        "max_batch": args.max_batch_segments,
-        "batch": d.batch_buckets,
-        "agents": d.agent_buckets,
-        "polylines": d.polyline_buckets,
-    }
+    buckets = server_buckets(args.max_batch_segments)
     on = ["--max-batch-segments", str(args.max_batch_segments)]
     on += ["--max-queue-delay-ms", str(args.max_queue_delay_ms)]
     settings = {"on": on, "off": ["--max-batch-segments", "1", "--max-queue-delay-ms", "0"]}
@@ -696,11 +709,11 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
             server.wait_ready()
         for protocol in protocols:
             for c in levels:
-                runs: dict[str, list[dict]] = {name: [] for name in servers}
-                for _ in range(args.repeats):  # each run with its reference measured right after it
-                    for name, server in servers.items():
-                        r = _closed_loop(args, protocol, server, segments, c)
-                        runs[name].append(_with_reference(r, reference, args.reference_seconds))
+                def closed(server, p=protocol, c=c):  # each run with its reference measured right after it
+                    return _with_reference(closed_loop(args, p, server, segments, c), reference,
+                                           args.reference_seconds)
+
+                runs = _take_turns(servers, args.repeats, closed)
                 for name, mine in runs.items():
                     row = _median(mine)
                     row.update(protocol=protocol, batching=name, concurrency=c)
@@ -721,11 +734,8 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
             for server in pools.values():
                 server.wait_ready()
             for protocol in protocols:
-                runs_w: dict[int, list[dict]] = {n: [] for n in pools}
-                for _ in range(args.repeats):
-                    for n, server in pools.items():
-                        clients = args.workers_concurrency
-                        runs_w[n].append(_closed_loop(args, protocol, server, segments, clients))
+                runs_w = _take_turns(pools, args.repeats, lambda server, p=protocol: closed_loop(
+                    args, p, server, segments, args.workers_concurrency))
                 for n, mine in runs_w.items():
                     w = _median(mine)
                     w.update(protocol=protocol, workers=n)
@@ -736,6 +746,15 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
         finally:
             for server in pools.values():
                 server.stop()
+
+
+def _take_turns(servers: dict, repeats: int, run) -> dict:
+    """{name: [run(server) for each repeat]}, the servers taking turns within each repeat."""
+    runs: dict = {name: [] for name in servers}
+    for _ in range(repeats):
+        for name, server in servers.items():
+            runs[name].append(run(server))
+    return runs
 
 
 ARRIVALS_POISSON = "Poisson, this process"
@@ -754,7 +773,7 @@ def _half_load(args, server: Server, protocol: str, segments: list[dict], client
         runs[ARRIVALS_FIXED] = []
     rates = []
     for _ in range(args.repeats):
-        peak = _closed_loop(args, protocol, server, segments, clients)
+        peak = closed_loop(args, protocol, server, segments, clients)
         rates.append(peak["throughput"] / 2)
         runs[ARRIVALS_POISSON].append(
             asyncio.run(run_open(protocol, server, segments, rates[-1], args.requests, args.seconds)))
@@ -768,7 +787,7 @@ def _half_load(args, server: Server, protocol: str, segments: list[dict], client
     return out
 
 
-def _closed_loop(args, protocol: str, server: Server, segments: list[dict], clients: int) -> dict[str, float]:
+def closed_loop(args, protocol: str, server: Server, segments: list[dict], clients: int) -> dict[str, float]:
     """One closed-loop run: wrk / h2load when `args.native` is set, else this process's clients."""
     if args.native is not None:
         return args.native.run(protocol, server, clients, args.seconds)

@@ -31,16 +31,6 @@ sys.path.insert(0, str(HERE))
 import bench_service  # noqa: E402 - after the path set-up
 
 
-def start(tree: Path, model: Path, extra: list[str]) -> bench_service.Server:
-    """A server run from `tree` (bench_service.Server runs `python -m service` in its REPO)."""
-    saved = bench_service.REPO
-    bench_service.REPO = tree
-    try:
-        return bench_service.Server(model, extra)
-    finally:
-        bench_service.REPO = saved
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--reference-src", type=Path, required=True, help="the other tree (a git worktree)")
@@ -56,6 +46,7 @@ def main() -> None:
     ap.add_argument("--open-rate", type=float, default=0.0,
                     help="also open loops at this many segments/s: Poisson arrivals from this process and, "
                     "with the native tools, h2load's fixed rate (p50 / p99 / p99 over p50)")
+    ap.set_defaults(requests=10**9)  # the Python client's runs are bounded by --seconds alone
     args = ap.parse_args()
 
     from service_support import real_segments
@@ -64,16 +55,11 @@ def main() -> None:
         ap.error(f"--reference-src {args.reference_src}: not a riskscreen tree (no service/__main__.py)")
     model = Path(args.model) if args.model else bench_service.pick_tiny()
     segments = real_segments(Path(args.recording), args.segments)
-    native = args.load_generator == "native" or (args.load_generator == "auto"
-                                                  and bench_service.NativeLoad.available())
-    if args.load_generator == "native" and not bench_service.NativeLoad.available():
-        ap.error("--load-generator native needs wrk and h2load (apt-get install -y wrk nghttp2-client)")
-    median_segment = sorted(segments, key=lambda s: len(s["agents"]))[len(segments) // 2]
-    load = bench_service.NativeLoad(median_segment) if native else None
+    load = args.native = bench_service.native_load(args.load_generator, segments)
     setups = {"reference": (args.reference_src, []), "this checkout": (HERE.parent, [])}
     if args.also:
         setups[f"this checkout {args.also}"] = (HERE.parent, shlex.split(args.also))
-    servers = {name: start(tree, model, extra) for name, (tree, extra) in setups.items()}
+    servers = {name: bench_service.Server(model, extra, repo=tree) for name, (tree, extra) in setups.items()}
     bench_service.freeze_client_heap()
     clients = [int(c) for c in args.clients.split(",")]
     protocols = args.protocols.split(",")
@@ -81,23 +67,20 @@ def main() -> None:
     try:
         for server in servers.values():
             server.wait_ready()
-        print(f"model {model.name}, {'wrk / h2load, the median segment' if native else 'Python client'}, "
+        print(f"model {model.name}, {'wrk / h2load, the median segment' if load else 'Python client'}, "
               f"{args.repeats} x {args.seconds:g} s per cell; start {time.strftime('%H:%M:%S')}", flush=True)
         for rep in range(args.repeats):
             order = list(servers) if rep % 2 == 0 else list(servers)[::-1]
             for protocol in protocols:
                 for c in clients:
                     for name in order:
-                        if load is not None:
-                            r = load.run(protocol, servers[name], c, args.seconds)
-                        else:
-                            r = asyncio.run(bench_service.run_level(protocol, servers[name], segments, c,
-                                                                    10**9, args.seconds))
+                        r = bench_service.closed_loop(args, protocol, servers[name], segments, c)
                         runs.setdefault((protocol, c, name), []).append(r)
                 for name in order if args.open_rate > 0 else []:
                     rate = args.open_rate
                     runs.setdefault((protocol, "Poisson", name), []).append(asyncio.run(
-                        bench_service.run_open(protocol, servers[name], segments, rate, 10**9, args.seconds)))
+                        bench_service.run_open(protocol, servers[name], segments, rate, args.requests,
+                                               args.seconds)))
                     if load is not None:
                         runs.setdefault((protocol, "fixed rate", name), []).append(
                             load.run_open(protocol, servers[name], rate, args.seconds))

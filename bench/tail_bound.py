@@ -40,11 +40,7 @@ def batch_costs(model: Path, recording: Path, seconds: float) -> dict[int, float
     import bench_service
     from service_support import real_segments
 
-    from service.config import ServiceConfig
-
-    cfg = ServiceConfig()
-    buckets = {"max_batch": max(SIZES), "batch": cfg.batch_buckets, "agents": cfg.agent_buckets,
-               "polylines": cfg.polyline_buckets}
+    buckets = bench_service.server_buckets(max(SIZES))
     reference = bench_service.Reference(model, real_segments(recording, 64), buckets)
     return {k: 1000.0 * k / reference.measure(k, seconds)["pipeline"] for k in SIZES}
 
