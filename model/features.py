@@ -19,7 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from model import polyline_kernels
 from model.polylines import (
+    CLIP_MARGIN_M,
     clip_to_disk,
     drop_repeated_points,
     interval_points_flat,
@@ -580,16 +582,15 @@ def _agent_arrays(segs: Sequence[Segment]) -> list[tuple[dict[str, np.ndarray], 
     return out
 
 
-def _flatten_validated(polylines: Sequence[Polyline]) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """`_flatten` of a validated segment's polylines (points already (P, 2) float64 arrays, so
-    none is converted on its own)."""
+def _concat_validated(polylines: Sequence[Polyline]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """A validated segment's polylines (points already (P, 2) float64 arrays) as one flat
+    (points, offsets) pair and their types, repeated points still in (the clip loop drops them)."""
     if not polylines:
         return np.zeros((0, 2)), np.zeros(1, dtype=np.int64), []
     pts = [pl.points for pl in polylines]
     off = np.zeros(len(pts) + 1, dtype=np.int64)
     off[1:] = np.cumsum([len(p) for p in pts])
-    flat, off = drop_repeated_points(np.concatenate(pts, axis=0).astype(np.float64, copy=False), off)
-    return flat, off, [pl.type for pl in polylines]
+    return np.concatenate(pts, axis=0).astype(np.float64, copy=False), off, [pl.type for pl in polylines]
 
 
 def _cumsum_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -610,22 +611,6 @@ def _cumsum_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     grid = np.zeros((len(sizes), width))
     grid[group, col] = values
     return np.cumsum(grid, axis=1)[group, col]
-
-
-def _segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray, n_seg: int) -> np.ndarray:
-    """`local_arc_length` of each segment's own (points, offsets) over many segments' polylines at
-    once (`seg_of`: the segment of each polyline, non-decreasing), bit for bit: the flat cumsum
-    that `local_arc_length` runs over one segment restarts at every segment here."""
-    z = len(points)
-    if z == 0:
-        return np.zeros(0)
-    counts = np.diff(offsets)
-    d = np.zeros(z)
-    d[1:] = np.hypot(points[1:, 0] - points[:-1, 0], points[1:, 1] - points[:-1, 1])
-    starts = offsets[:-1][counts > 0]
-    d[starts] = 0.0
-    c = _cumsum_per_group(d, np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64))
-    return c - np.repeat(c[starts], counts[counts > 0])
 
 
 def _segment_keys(offsets: np.ndarray, arc: np.ndarray, totals: np.ndarray, seg_of: np.ndarray,
@@ -650,11 +635,11 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
     disk); only the per-segment arc-length interpolation (resampling, mid poses) loops."""
     n_seg = len(polylines_of)
     seg_of_input = np.repeat(np.arange(n_seg), [len(p) for p in polylines_of])
-    pts, off, types = _flatten_validated([pl for polys in polylines_of for pl in polys])
-    centres = origins[0] if n_seg == 1 else origins[seg_of_input]  # one disk, or one per polyline
-    pts, off, parent = clip_to_disk(pts, off, centres, cfg.map_radius_m)
+    pts, off, types = _concat_validated([pl for polys in polylines_of for pl in polys])
+    pts, off, parent = polyline_kernels.clip_to_disks(pts, off, origins[seg_of_input], cfg.map_radius_m,
+                                                      cfg.map_radius_m + CLIP_MARGIN_M)
     seg_of = seg_of_input[parent]  # segment of every clipped piece (non-decreasing)
-    arc = _segment_arc(pts, off, seg_of, n_seg)
+    arc = polyline_kernels.segment_arc(pts, off, seg_of)
     totals = polyline_lengths(pts, off, arc)
     piece, lo, hi = split_intervals(totals, cfg.polyline_max_length_m)
     q_bounds = np.searchsorted(seg_of, np.arange(n_seg + 1))  # clipped polylines of each segment
@@ -680,11 +665,11 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
         res_of.append(res)
     keep = np.concatenate(kept)
     res_all = np.concatenate(res_of) if res_of else np.zeros((0, cfg.polyline_points, 2))
-    kept_pts, kept_off = interval_points_flat(pts, off, piece[keep], lo[keep], hi[keep])
+    kept_pts, kept_off = polyline_kernels.interval_points(pts, off, piece[keep], lo[keep], hi[keep])
     kept_seg = seg_of[piece[keep]]
     kept_types = [types[t] for t in parent[piece[keep]].tolist()]
     pts2, off2 = drop_repeated_points(kept_pts, kept_off)  # as _flatten would on the kept pieces
-    arc2 = _segment_arc(pts2, off2, kept_seg, n_seg)
+    arc2 = polyline_kernels.segment_arc(pts2, off2, kept_seg)
     totals2 = polyline_lengths(pts2, off2, arc2)
     m_bounds = np.searchsorted(kept_seg, np.arange(n_seg + 1))
     # `pose_at_middle` of every kept piece over its whole length, on its segment's own keys

@@ -115,7 +115,7 @@ def split_polyline(points: np.ndarray, max_length: float) -> list[np.ndarray]:
 # ---------------------------------------------------------------------------------------------
 
 
-_CLIP_MARGIN_M = 1.0  # m, far above float64 rounding of the disk test for |coordinates| <= 1e6 m
+CLIP_MARGIN_M = 1.0  # m, far above float64 rounding of the disk test for |coordinates| <= 1e6 m
 
 
 def drop_repeated_points(points: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -170,7 +170,7 @@ def clip_to_disk(
     """All polylines clipped to the disk: (points, offsets, parent polyline index of each piece).
 
     Same result as `clip_polyline_to_disk` on each polyline, in order. The quadratic runs only on
-    segments whose bounding box comes within `_CLIP_MARGIN_M` of the disk's (the others cannot
+    segments whose bounding box comes within `CLIP_MARGIN_M` of the disk's (the others cannot
     touch it), which is most of the work saved when a client sends a larger map than the disk.
     `center` is one (2,) centre or one per polyline (Q, 2) (many segments' maps clipped at once).
     """
@@ -185,7 +185,7 @@ def clip_to_disk(
     if center.ndim == 2:  # per polyline: each point gets its polyline's centre
         center = np.repeat(center, counts, axis=0).T
     ax, ay = points[:, 0] - center[0], points[:, 1] - center[1]
-    reach = radius + _CLIP_MARGIN_M
+    reach = radius + CLIP_MARGIN_M
     near_x = (np.minimum(ax[:-1], ax[1:]) <= reach) & (np.maximum(ax[:-1], ax[1:]) >= -reach)
     near_y = (np.minimum(ay[:-1], ay[1:]) <= reach) & (np.maximum(ay[:-1], ay[1:]) >= -reach)
     cand = np.flatnonzero(has_next[:-1] & near_x & near_y)

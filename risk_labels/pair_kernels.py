@@ -16,25 +16,14 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
+
+from risk_labels.jit import compiled as _compiled
 
 REACH_REL_SLACK = 1e-9  # the centre cull keeps pairs within (1 + slack) r^2 + slack of touching
 REACH_ABS_SLACK = 1e-9  # m^2
 MIN_REL_SPEED_SQ = 1e-12  # (m/s)^2, floor of |dv|^2 in the closest-approach time
 PARALLEL_SLACK_RAD = 1e-12  # headings this close to the sideswipe limit count as parallel
-
-_JIT = dict(nogil=True, fastmath=False, error_model="numpy")
-
-
-def _compiled(fn):
-    """numba.njit with the machine code cached on disk (NUMBA_CACHE_DIR, else next to this file or
-    in the user's cache folder), or compiled once per process (about 1.5 s) where none of those is
-    writable: a read-only container must still start."""
-    try:
-        return numba.njit(cache=True, **_JIT)(fn)
-    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
-        return numba.njit(cache=False, **_JIT)(fn)
 
 
 @_compiled
@@ -186,6 +175,35 @@ def pair_pet(x, y, psi, valid, length, width, i, j, dt: float) -> np.ndarray:
     return out
 
 
+@_compiled
+def least_ttc_loop(x, y, vx, vy, c, s, hl, hw, radius, i, j, horizon, out):
+    """Per agent, the least box TTC over pairs (i, j): `ssm._ttc_kernel` (the circle cull, then
+    the contact interval) per pair, reduced with min into out[i] and out[j]."""
+    for p in range(i.size):
+        a, b = i[p], j[p]
+        dx, dy, wx, wy = x[b] - x[a], y[b] - y[a], vx[b] - vx[a], vy[b] - vy[a]
+        if not math.hypot(dx, dy) - radius[a] - radius[b] <= math.hypot(wx, wy) * horizon:
+            continue  # circumscribed circles cannot meet within the horizon (NaN: no value either)
+        t = box_ttc(dx, dy, wx, wy, c[a], s[a], hl[a], hw[a], c[b], s[b], hl[b], hw[b], horizon)
+        if t < out[a]:
+            out[a] = t
+        if t < out[b]:
+            out[b] = t
+
+
+def least_ttc(x, y, vx, vy, c, s, hl, hw, radius, i, j, horizon: float) -> np.ndarray:
+    """(N,) least box TTC (s) of each agent over the pairs (i, j) it is in, inf where none closes
+    within the horizon: `ssm.ttc` from its per-agent arrays (cos / sin of the heading, half
+    length and width, circumscribed radius)."""
+    per_agent = _f64(x, y, vx, vy, c, s, hl, hw, radius)
+    if any(a.ndim != 1 or a.shape != per_agent[0].shape for a in per_agent):
+        raise ValueError(f"least_ttc needs (N,) arrays of one agent set, got {[a.shape for a in per_agent]}")
+    i, j = _checked_pairs(i, j, per_agent[0].size)
+    out = np.full(per_agent[0].size, np.inf)
+    least_ttc_loop(*per_agent, i, j, float(horizon), out)
+    return out
+
+
 def _check_shapes(per_frame, per_agent) -> None:
     """(N, T) state arrays and (N,) sizes of one agent set (the loops index them unchecked)."""
     shape = np.shape(per_frame[0])
@@ -215,8 +233,9 @@ def _i64(*arrays) -> list[np.ndarray]:
 
 
 def warm_up() -> None:
-    """Compile (or load from the disk cache) both loops now, so that no request pays for it."""
+    """Compile (or load from the disk cache) the loops now, so that no request pays for it."""
     x = np.array([[0.0, 1.0], [3.0, 2.0]])
     valid, size, i, j = np.ones(x.shape, bool), np.array([4.5, 4.5]), np.array([0]), np.array([1])
     pair_frame_ttc(x, x, x, x, x, valid, size, size, i, j, 1, 4.0, 1.0)
     pair_pet(x, x, x, valid, size, size, i, j, 0.1)
+    least_ttc(x[0], x[0], x[0], x[0], x[0], x[0], size, size, size, i, j, 4.0)

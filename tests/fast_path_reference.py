@@ -22,6 +22,7 @@ from model.features import (
     SegmentError,
     ValidatedSegment,
     _coordinates_ok,
+    _cumsum_per_group,
     _last_valid_index,
     _prepare,
     rotate,
@@ -427,3 +428,20 @@ def recording_windows(path: str) -> tuple:
     map_path = find_map(rec.scenario, Path(path), None)
     map_data = load_map(map_path) if map_path is not None else None
     return tuple(windows_from_recording(rec, {"risk": np.zeros_like(rec.x)}, FeatureConfig(), map_data))
+
+
+def segment_arc_reference(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray,
+                          n_seg: int) -> np.ndarray:
+    """`features._segment_arc` as it was in numpy (now `model.polyline_kernels.segment_arc`):
+    `local_arc_length` of each segment's own (points, offsets) over many segments' polylines at
+    once (`seg_of`: the segment of each polyline, non-decreasing), bit for bit."""
+    z = len(points)
+    if z == 0:
+        return np.zeros(0)
+    counts = np.diff(offsets)
+    d = np.zeros(z)
+    d[1:] = np.hypot(points[1:, 0] - points[:-1, 0], points[1:, 1] - points[:-1, 1])
+    starts = offsets[:-1][counts > 0]
+    d[starts] = 0.0
+    c = _cumsum_per_group(d, np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64))
+    return c - np.repeat(c[starts], counts[counts > 0])

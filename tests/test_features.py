@@ -776,3 +776,97 @@ def test_flat_clip_with_one_centre_per_polyline_equals_clipping_each_alone():
     assert got_parent.tolist() == parents and len(set(parents)) >= 20
     for k, piece in enumerate(pieces):
         assert np.array_equal(got_pts[got_off[k]:got_off[k + 1]], piece)
+
+
+# --- the compiled map loops (model.polyline_kernels) equal the numpy forms they replaced ---
+
+
+def _kernel_cases(seed: int, trials: int = 120):
+    """Random flat polyline sets: repeated points (runs of them), one centre per polyline or one
+    for all, radii from a few metres to past the whole map, empty polylines in between."""
+    rng = np.random.default_rng(seed)
+    for trial in range(trials):
+        polys = random_polylines(rng, int(rng.integers(1, 14)))
+        if trial % 3 == 0:
+            polys = [np.repeat(p, rng.integers(1, 4, len(p)), axis=0) for p in polys]
+        if trial % 7 == 0 and len(polys) > 2:
+            polys[1] = polys[1][:0]  # an empty polyline inside the flat arrays
+        off = np.concatenate([[0], np.cumsum([len(p) for p in polys])]).astype(np.int64)
+        centres = rng.uniform(-60, 60, (len(polys), 2))
+        if trial % 2:
+            centres[:] = centres[0]
+        yield np.concatenate(polys), off, centres, float(rng.choice([3.0, 20.0, 45.0, 500.0]))
+
+
+def _assert_kernels_equal_numpy(pts, off, centres, radius, seg_of=None):
+    from fast_path_reference import segment_arc_reference
+
+    from model import polyline_kernels as K
+
+    got = K.clip_to_disks(pts, off, centres, radius, radius + P.CLIP_MARGIN_M)
+    ref = P.clip_to_disk(*P.drop_repeated_points(pts, off), centres, radius)
+    for g, r in zip(got, ref, strict=True):
+        assert g.dtype == r.dtype and np.array_equal(g, r)
+    cp, co, parent = ref
+    if seg_of is None:
+        seg_of = np.sort(np.random.default_rng(len(cp)).integers(0, 3, len(parent)))
+    assert np.array_equal(K.segment_arc(cp, co, seg_of), segment_arc_reference(cp, co, seg_of, 3))
+    if len(parent):
+        piece, lo, hi = P.split_intervals(P.polyline_lengths(cp, co), 7.0)
+        got = K.interval_points(cp, co, piece, lo, hi)
+        for g, r in zip(got, P.interval_points_flat(cp, co, piece, lo, hi), strict=True):
+            assert np.array_equal(g, r)
+    return len(parent)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_compiled_map_loops_equal_the_numpy_forms_on_random_polylines(seed):
+    pieces = [_assert_kernels_equal_numpy(*case) for case in _kernel_cases(seed)]
+    assert sum(p > 0 for p in pieces) > 60 and sum(p == 0 for p in pieces) > 3  # both outcomes met
+
+
+def test_compiled_interval_loop_equals_the_numpy_form_at_its_branches():
+    from model import polyline_kernels as K
+
+    rng = np.random.default_rng(31)
+    for _ in range(20):
+        polys = random_polylines(rng, int(rng.integers(1, 15)))
+        pts, off = flat(polys)
+        kept = [pts[off[i]:off[i + 1]] for i in range(len(off) - 1)]
+        piece, lo, hi = _interval_cases(rng, kept)
+        got = K.interval_points(pts, off, piece, lo, hi)
+        for g, r in zip(got, P.interval_points_flat(pts, off, piece, lo, hi), strict=True):
+            assert np.array_equal(g, r)
+
+
+def test_compiled_map_loops_equal_the_numpy_forms_on_a_real_map(data_root):
+    from model.maps import load_map
+
+    gl = load_map(data_root / "maps" / "DR_USA_Intersection_GL.osm")
+    polys = [np.asarray(p.points, dtype=np.float64) for p in gl.polylines]
+    pts = np.concatenate(polys)
+    off = np.concatenate([[0], np.cumsum([len(p) for p in polys])]).astype(np.int64)
+    rng = np.random.default_rng(5)
+    for centre in pts[rng.integers(0, len(pts), 6)]:  # disks around points of the map
+        for radius in (CFG.map_radius_m, 15.0):
+            n = _assert_kernels_equal_numpy(pts, off, np.broadcast_to(centre, (len(polys), 2)), radius,
+                                            seg_of=None)
+            assert n > 0
+
+
+def test_compiled_map_loops_refuse_arrays_they_would_read_past():
+    from model import polyline_kernels as K
+
+    pts = np.zeros((4, 2))
+    with pytest.raises(ValueError, match="offsets"):
+        K.clip_to_disks(pts, np.array([0, 5]), np.zeros((1, 2)), 10.0, 11.0)
+    with pytest.raises(ValueError, match="offsets"):
+        K.segment_arc(pts, np.array([0, 3, 2, 4]), np.zeros(3, dtype=np.int64))
+    with pytest.raises(ValueError, match="segment indices"):
+        K.segment_arc(pts, np.array([0, 4]), np.zeros(2, dtype=np.int64))
+    with pytest.raises(ValueError, match=r"\(Z, 2\)"):
+        K.clip_to_disks(np.zeros((4, 3)), np.array([0, 4]), np.zeros((1, 2)), 10.0, 11.0)
+    with pytest.raises(IndexError):
+        K.interval_points(pts, np.array([0, 4]), np.array([1]), np.array([0.0]), np.array([1.0]))
+    with pytest.raises(IndexError):
+        K.interval_points(pts, np.array([0, 0, 4]), np.array([0]), np.array([0.0]), np.array([1.0]))

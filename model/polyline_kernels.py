@@ -1,0 +1,225 @@
+"""Compiled (numba) forms of the map-feature steps that touch every point a segment sends:
+dropping repeated points and clipping to the disk, arc lengths, and cutting interval pieces.
+
+Why compiled: a segment's map arrives as tens of thousands of points, most of them outside the
+disk, and the service builds features for batches of one or two segments. The vectorised forms
+in `model.polylines` make a few dozen numpy passes over all points (each a temporary array) and
+pay a fixed cost per call; a loop touches each point once and releases the GIL.
+
+Each loop repeats the arithmetic of the vectorised form it replaces, operation for operation
+(IEEE double, no fast-math), so results are equal bit for bit; `tests/test_features.py` checks
+them against those forms, which stay in `model.polylines` as the reference (and as the per-segment
+path of `prepare_polylines`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from risk_labels.jit import compiled
+
+
+@compiled
+def _clip_loop(points, offsets, centres, radius, reach, out, out_off, parent):
+    """Repeated points dropped, then every segment's part inside its polyline's disk; fills
+    out / out_off / parent and returns (points written, pieces written)."""
+    n_pts = 0
+    n_pieces = 0
+    r2 = radius * radius
+    for q in range(len(offsets) - 1):
+        cx, cy = centres[q, 0], centres[q, 1]
+        prev_hit = -2  # local index of the last hit segment that reached its end inside the disk
+        k = -1  # local index of the current segment among the kept points
+        have = False
+        px = py = 0.0
+        for z in range(offsets[q], offsets[q + 1]):
+            x, y = points[z, 0], points[z, 1]
+            if have and x == px and y == py:
+                continue  # equal to its predecessor (a zero-length segment): dropped
+            if not have:
+                have, px, py = True, x, y
+                continue
+            k += 1
+            ax0, ay0, ax1, ay1 = px - cx, py - cy, x - cx, y - cy
+            sx, sy = px, py
+            px, py = x, y
+            if not ((ax0 if ax0 < ax1 else ax1) <= reach and (ax0 if ax0 > ax1 else ax1) >= -reach
+                    and (ay0 if ay0 < ay1 else ay1) <= reach and (ay0 if ay0 > ay1 else ay1) >= -reach):
+                continue
+            dx, dy = ax1 - ax0, ay1 - ay0
+            a = dx * dx + dy * dy
+            b = ax0 * dx + ay0 * dy
+            c = (ax0 * ax0 + ay0 * ay0) - r2
+            disc = b * b - a * c
+            if a > 0:
+                sq = math.sqrt(disc if disc >= 0.0 else 0.0)  # np.maximum(disc, 0.0)
+                lo = (-b - sq) / a
+                hi = (-b + sq) / a
+            else:
+                lo, hi = 0.0, 1.0
+            t0 = lo if lo > 0.0 else 0.0
+            t0 = t0 if t0 < 1.0 else 1.0
+            t1 = hi if hi > 0.0 else 0.0
+            t1 = t1 if t1 < 1.0 else 1.0
+            hit = (disc >= 0 and hi >= 0.0 and lo <= 1.0 and t1 > t0) if a > 0 else c <= 0
+            if not hit:
+                continue
+            if not (prev_hit == k - 1 and t0 == 0.0):  # a new piece: its start point first
+                out[n_pts, 0], out[n_pts, 1] = sx + t0 * dx, sy + t0 * dy
+                n_pts += 1
+                if n_pieces:
+                    out_off[n_pieces] = n_pts - 1
+                parent[n_pieces] = q
+                n_pieces += 1
+            out[n_pts, 0], out[n_pts, 1] = sx + t1 * dx, sy + t1 * dy
+            n_pts += 1
+            prev_hit = k if t1 == 1.0 else -2
+    out_off[n_pieces] = n_pts
+    return n_pts, n_pieces
+
+
+def clip_to_disks(points: np.ndarray, offsets: np.ndarray, centres: np.ndarray, radius: float,
+                  reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`polylines.clip_to_disk(*polylines.drop_repeated_points(points, offsets), centres, radius)`:
+    (points, offsets, parent polyline of each piece), with `centres` one (2,) per polyline (Q, 2)
+    and `reach` the bounding-box cull's distance (radius + its margin)."""
+    points, offsets = _f64_points(points), _i64_offsets(offsets, len(points))
+    centres = np.ascontiguousarray(np.broadcast_to(centres, (len(offsets) - 1, 2)), dtype=np.float64)
+    out = np.empty((2 * len(points), 2))
+    out_off = np.zeros(len(points) + 1, dtype=np.int64)
+    parent = np.empty(len(points), dtype=np.int64)
+    n_pts, n_pieces = _clip_loop(points, offsets, centres, float(radius), float(reach), out, out_off, parent)
+    return out[:n_pts].copy(), out_off[: n_pieces + 1].copy(), parent[:n_pieces].copy()
+
+
+@compiled
+def _segment_arc_loop(points, offsets, seg_of, out):
+    """Arc length from each polyline's start, as `features._segment_arc`: one running sum over
+    all points of a segment's polylines (restarted per segment), minus its value at the start of
+    the point's polyline."""
+    total = 0.0
+    current = -1
+    for q in range(len(offsets) - 1):
+        if seg_of[q] != current:  # a new segment's polylines: a new sum
+            total, current = 0.0, seg_of[q]
+        p0, p1 = offsets[q], offsets[q + 1]
+        if p1 == p0:
+            continue
+        start = total  # the start point's step is zero: the sum stays where it was
+        out[p0] = start - start
+        for z in range(p0 + 1, p1):
+            total += math.hypot(points[z, 0] - points[z - 1, 0], points[z, 1] - points[z - 1, 1])
+            out[z] = total - start
+
+
+def segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray) -> np.ndarray:
+    """`features._segment_arc`: (Z,) arc length of every point within its polyline, summed per
+    segment (`seg_of`: each polyline's segment, non-decreasing) as the per-segment form sums."""
+    points, offsets = _f64_points(points), _i64_offsets(offsets, len(points))
+    seg_of = np.ascontiguousarray(seg_of, dtype=np.int64)
+    if len(seg_of) != len(offsets) - 1:
+        raise ValueError(f"segment_arc: {len(seg_of)} segment indices for {len(offsets) - 1} polylines")
+    out = np.zeros(len(points))
+    _segment_arc_loop(points, offsets, seg_of, out)
+    return out
+
+
+@compiled
+def _interp_row(s, v, first, count, x):
+    """`polylines._interp_rows` of one row and one coordinate (np.interp's arithmetic)."""
+    j = -1
+    for i in range(first, first + count):
+        if s[i] <= x:
+            j += 1
+    last = first + count - 1
+    if j < 0:
+        return v[first]
+    jg = first + (j if j < count - 1 else count - 1)
+    if j < count - 1 and s[jg] == x:
+        return v[jg]
+    if j >= count - 1:
+        return v[last]
+    nxt = jg + 1
+    slope = (v[nxt] - v[jg]) / (s[nxt] - s[jg])
+    return slope * (x - s[jg]) + v[jg]
+
+
+@compiled
+def _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, fill):
+    """Counts (fill False) or writes (fill True) every interval's points."""
+    for z in range(len(points)):  # arc length from each polyline's start, summed point by point
+        s[z] = 0.0
+    for q in range(len(offsets) - 1):
+        acc = 0.0
+        for z in range(offsets[q] + 1, offsets[q + 1]):
+            acc += math.hypot(points[z, 0] - points[z - 1, 0], points[z, 1] - points[z - 1, 1])
+            s[z] = acc
+    xs, ys = points[:, 0], points[:, 1]
+    for k in range(len(piece)):
+        first, last = offsets[piece[k]], offsets[piece[k] + 1] - 1
+        count = last - first + 1
+        total = s[last]
+        eps = 1e-9 * (total if total > 1.0 else 1.0)
+        full = lo[k] <= eps and hi[k] >= total - eps
+        w = out_off[k]
+        if not full:
+            if fill:
+                out[w, 0] = _interp_row(s, xs, first, count, lo[k])
+                out[w, 1] = _interp_row(s, ys, first, count, lo[k])
+            w += 1
+        for z in range(first, last + 1):
+            if full or (s[z] > lo[k] + eps and s[z] < hi[k] - eps):
+                if fill:
+                    out[w, 0], out[w, 1] = xs[z], ys[z]
+                w += 1
+        if not full:
+            if fill:
+                out[w, 0] = _interp_row(s, xs, first, count, hi[k])
+                out[w, 1] = _interp_row(s, ys, first, count, hi[k])
+            w += 1
+        if not fill:
+            out_off[k + 1] = w
+
+
+def interval_points(points: np.ndarray, offsets: np.ndarray, piece: np.ndarray, lo: np.ndarray,
+                    hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`polylines.interval_points_flat`: the vertices of polyline piece[k] between arc lengths
+    lo[k] and hi[k] (ends interpolated), for every k, as one flat (points, offsets) pair."""
+    points, offsets = _f64_points(points), _i64_offsets(offsets, len(points))
+    piece = np.ascontiguousarray(piece, dtype=np.int64)
+    lo, hi = np.ascontiguousarray(lo, dtype=np.float64), np.ascontiguousarray(hi, dtype=np.float64)
+    if not len(piece) == len(lo) == len(hi):
+        raise ValueError(f"interval_points: {len(piece)} pieces, {len(lo)} starts, {len(hi)} ends")
+    if len(piece) and (piece.min() < 0 or piece.max() >= len(offsets) - 1 or
+                       (offsets[piece + 1] - offsets[piece]).min() < 1):
+        raise IndexError("interval_points: a piece names a polyline that does not exist or is empty")
+    s, out_off = np.empty(len(points)), np.zeros(len(piece) + 1, dtype=np.int64)
+    _interval_loop(points, offsets, piece, lo, hi, s, out_off, np.empty((0, 2)), False)
+    out = np.empty((int(out_off[-1]), 2))
+    _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, True)
+    return out, out_off
+
+
+def _f64_points(points: np.ndarray) -> np.ndarray:
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(f"points must be (Z, 2), got {points.shape}")
+    return points
+
+
+def _i64_offsets(offsets: np.ndarray, z: int) -> np.ndarray:
+    """Offsets the loops can trust: they index without bounds checks."""
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64).reshape(-1)
+    if len(offsets) == 0 or offsets[0] != 0 or offsets[-1] != z or (np.diff(offsets) < 0).any():
+        raise ValueError(f"offsets must rise from 0 to the {z} points, got {offsets[:4]}...{offsets[-2:]}")
+    return offsets
+
+
+def warm_up() -> None:
+    """Compile (or load from the disk cache) the loops now, so that no request pays for it."""
+    pts, off = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [30.0, 5.0]]), np.array([0, 4])
+    cp, co, _ = clip_to_disks(pts, off, np.zeros((1, 2)), 20.0, 21.0)
+    segment_arc(cp, co, np.zeros(len(co) - 1, dtype=np.int64))
+    interval_points(cp, co, np.array([0]), np.array([1.0]), np.array([5.0]))
