@@ -23,6 +23,7 @@ import dataclasses
 
 import numpy as np
 
+from model.future_kernels import expand_tracks
 from risk_labels.conflict_rule import ConflictConfig, WindowTracks, pair_frame_ttc, pair_pet
 
 MIN_HEADING_SPEED = 0.5  # m/s, below this a predicted step keeps the previous heading
@@ -119,25 +120,14 @@ def _batch_tracks(segments, futures, agents_of, dt: float) -> WindowTracks:
     size = {name: gather(name) for name in ("length", "width")}
     xy = np.concatenate([np.asarray(fut, dtype=np.float64)[ag]
                          for fut, ag in zip(futures, agents_of, strict=True)])  # (G, K, F, 2)
-    g, k_modes, f = xy.shape[:3]
-    h = hvalid.shape[1]
-    last = h - 1
-    vx, vy, psi = predicted_states(xy, np.stack([hist["x"][:, last], hist["y"][:, last]], -1),
-                                   hist["heading"][:, last], dt)
-
-    def stack(hist_part: np.ndarray, fut: np.ndarray) -> np.ndarray:  # (G, H), (G, K, F) -> (G K, H + F)
-        out = np.empty((g, k_modes, h + f), dtype=fut.dtype)
-        out[:, :, :h] = hist_part[:, None, :]
-        out[:, :, h:] = fut
-        return out.reshape(g * k_modes, h + f)
-
-    rows = g * k_modes
+    k_modes = xy.shape[1]
+    rows = xy.shape[0] * k_modes
+    t = expand_tracks(hist, hvalid, xy, dt, MIN_HEADING_SPEED)  # `predicted_states`, compiled
     return WindowTracks(
         agent_ids=[""] * rows, agent_types=[""] * rows,
         length=np.repeat(size["length"], k_modes), width=np.repeat(size["width"], k_modes),
-        x=stack(hist["x"], xy[..., 0]), y=stack(hist["y"], xy[..., 1]),
-        vx=stack(hist["vx"], vx), vy=stack(hist["vy"], vy), psi=stack(hist["heading"], psi),
-        valid=stack(hvalid, np.ones((g, k_modes, f), bool)), n_history=h, dt=dt,
+        x=t["x"], y=t["y"], vx=t["vx"], vy=t["vy"], psi=t["psi"], valid=t["valid"],
+        n_history=hvalid.shape[1], dt=dt,
     )
 
 

@@ -264,3 +264,60 @@ def test_future_ssm_batch_equals_the_reference_on_real_windows(data_root):
             _assert_same_ssm(g, w)
         want += ref
     assert sum(w.conflict_probability > 0 for w in want) >= 3
+
+
+def _numpy_expanded(hist, hvalid, xy, dt):
+    """`predicted_states` + the history repeated per mode, agent-major rows: the numpy form that
+    `model.future_kernels.expand_tracks` replaced in `_batch_tracks`."""
+    from model.future_ssm import MIN_HEADING_SPEED, predicted_states
+
+    assert MIN_HEADING_SPEED == 0.5
+    g, k, f = xy.shape[:3]
+    h = hvalid.shape[1]
+    last_xy = np.stack([hist["x"][:, -1], hist["y"][:, -1]], -1)
+    vx, vy, psi = predicted_states(xy, last_xy, hist["heading"][:, -1], dt)
+
+    def stack(hist_part, fut):
+        out = np.empty((g, k, h + f), dtype=fut.dtype)
+        out[:, :, :h] = hist_part[:, None, :]
+        out[:, :, h:] = fut
+        return out.reshape(g * k, h + f)
+
+    return {"x": stack(hist["x"], xy[..., 0]), "y": stack(hist["y"], xy[..., 1]), "vx": stack(hist["vx"], vx),
+            "vy": stack(hist["vy"], vy), "psi": stack(hist["heading"], psi),
+            "valid": stack(hvalid, np.ones((g, k, f), bool))}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_future_tracks_equal_the_numpy_form(seed):
+    """Bit for bit, with agents that stop (speeds around the heading threshold), jump, or carry
+    NaN predictions, and headings from numpy's arctangent (not the C library's)."""
+    from model.future_kernels import expand_tracks
+
+    rng = np.random.default_rng(seed)
+    g, k, f, h = int(rng.integers(1, 12)), int(rng.integers(1, 7)), 30, int(rng.integers(1, 11))
+    dt = 0.1
+    steps = rng.normal(0, 1, (g, k, f, 2)) * rng.choice([0.01, 0.05, 0.5, 3.0], (g, k, f, 1))
+    xy = rng.normal(0, 20, (g, 1, 1, 2)) + np.cumsum(steps, axis=2)
+    xy[rng.random((g, k, f)) < 0.03] = np.nan
+    hist = {n: rng.normal(0, 5, (g, h)) for n in ("x", "y", "vx", "vy", "heading")}
+    hvalid = rng.random((g, h)) < 0.8
+    got, want = expand_tracks(hist, hvalid, xy, dt, 0.5), _numpy_expanded(hist, hvalid, xy, dt)
+    for name in want:
+        assert got[name].dtype == want[name].dtype, name
+        assert np.array_equal(got[name], want[name], equal_nan=True), name
+    moving = np.hypot(got["vx"][:, h:], got["vy"][:, h:]) >= 0.5
+    assert moving.any() and (~moving).any()  # both heading branches were taken
+
+
+def test_compiled_future_tracks_refuse_shapes_they_would_read_past():
+    from model.future_kernels import expand_tracks
+
+    hist = {n: np.zeros((2, 3)) for n in ("x", "y", "vx", "vy", "heading")}
+    with pytest.raises(ValueError, match="history states"):
+        expand_tracks(hist, np.ones((2, 3), bool), np.zeros((3, 1, 4, 2)), 0.1, 0.5)
+    with pytest.raises(ValueError, match=r"\(G, K, F, 2\)"):
+        expand_tracks(hist, np.ones((2, 3), bool), np.zeros((2, 4, 2)), 0.1, 0.5)
+    with pytest.raises(ValueError, match="history states"):
+        expand_tracks({**hist, "vy": np.zeros((2, 2))}, np.ones((2, 3), bool), np.zeros((2, 1, 4, 2)), 0.1,
+                      0.5)
