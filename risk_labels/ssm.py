@@ -39,6 +39,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from risk_labels import pair_kernels
 from risk_labels.config import SSMConfig
 from risk_labels.geometry import (
     _contact_interval_cs,
@@ -203,8 +204,13 @@ def ttc_pairwise(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
 
 
 def ttc(states: AgentStates, cfg: SSMConfig) -> np.ndarray:
-    """(N,) least box TTC over the other agents of the same group, s; inf if none."""
-    return _aggregate(states, cfg, _ttc_kernel, np.inf, np.minimum, symmetric=True)
+    """(N,) least box TTC over the other agents of the same group, s; inf if none. The pairs run
+    in a compiled loop (`pair_kernels.least_ttc`), equal bit for bit to `_aggregate` over
+    `_ttc_kernel` (tests/test_ssm.py), without its chunks' temporary arrays."""
+    b = _Boxes(states)
+    i, j = same_group_pairs(states.group)
+    return pair_kernels.least_ttc(b.x, b.y, b.vx, b.vy, b.c, b.s, b.hl, b.hw, b.radius, i, j,
+                                  cfg.ttc_horizon_s)
 
 
 def thw_pairwise(states: AgentStates, cfg: SSMConfig) -> np.ndarray:

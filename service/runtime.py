@@ -31,7 +31,9 @@ from model.features import (
     build_features,
     decode_outputs,
 )
+from model.future_kernels import warm_up as compile_future_kernels
 from model.onnx_io import OnnxModelError, open_model
+from model.polyline_kernels import warm_up as compile_map_kernels
 from risk_labels.pair_kernels import warm_up as compile_pair_kernels
 from service.config import ServiceConfig
 
@@ -202,9 +204,11 @@ class ModelRuntime:
 
     def warm_up(self) -> int:
         """Run every bucket shape once (so none is planned on a live request) and compile the
-        decoder's pair loops; returns how many shapes."""
+        feature builder's map loops and the decoder's track and pair loops; returns how many shapes."""
         shapes = self.buckets.all_shapes()
         t0 = time.perf_counter()
+        compile_map_kernels()
+        compile_future_kernels()
         compile_pair_kernels()
         for b, n, m in shapes:
             out = self.run(dummy_features(self.feature_config, b, n, m))

@@ -28,6 +28,8 @@ SERVICE_MAY_IMPORT = {
     "model.fusion",  # the fused screening score: numpy, and what it imports is numpy-only too
     "model.onnx_io",  # opening an exported model: onnxruntime + numpy, no torch or onnx package
     "risk_labels.pair_kernels",  # the decoder's compiled pair loops (numba + numpy), warmed up at start
+    "model.polyline_kernels",  # the feature builder's compiled map loops, warmed up at start too
+    "model.future_kernels",  # the decoder's compiled predicted-track loops, the same
 }
 PRODUCTION = ("risk_labels", "model", "training", "service", "riskscreen")
 

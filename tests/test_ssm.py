@@ -255,3 +255,26 @@ def test_ttc_agrees_with_ray_casting_up_to_5_s(real_frames):
         assert_same(fast, oracle, rtol=1e-9)
         finite += int(np.isfinite(fast).sum())
     assert finite > 20
+
+
+def test_compiled_ttc_equals_the_vectorised_kernel_bit_for_bit():
+    """ssm.ttc runs its pairs in a compiled loop; the numpy pair kernel it replaced
+    (`_aggregate` over `_ttc_kernel`, chunked) must give the same bits, on random scenes
+    (overlapping, closing, parallel, standing, NaN states) and across chunk sizes."""
+    from risk_labels.ssm import _aggregate, _ttc_kernel
+
+    rng = np.random.default_rng(41)
+    finite = 0
+    for trial in range(12):
+        s = random_scene(rng, n=int(rng.integers(2, 40)), groups=int(rng.integers(1, 4)), spread=25.0)
+        if trial % 3 == 0:
+            s.vx[: len(s.vx) // 3] = 0.0  # standing agents: zero relative speed on some axes
+            s.vy[: len(s.vy) // 3] = 0.0
+        if trial % 4 == 1:
+            s.x[0] = np.nan
+        cfg = SSMConfig(chunk_pairs=int(rng.integers(1, 50)))
+        got = ssm.ttc(s, cfg)
+        want = _aggregate(s, cfg, _ttc_kernel, np.inf, np.minimum, symmetric=True)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+        finite += int(np.isfinite(got).sum())
+    assert finite > 20  # closing pairs were met, not only infinities
