@@ -93,6 +93,10 @@ class ServiceConfig:
         1, "Retry-After seconds of 503 answers that have no measured wait (draining, before the first batch)"
     )
     log_level: str = _knob("info", "log level (debug, info, warning, error)")
+    access_log_flush_ms: float = _knob(
+        200.0, "request log lines are written in bursts, at most this many ms apart (0 = each at once; "
+        "other lines are always written at once)"
+    )
     sink: str = _knob("", "database URL every scored segment is written to (sqlite:///PATH or "
                       "postgresql+psycopg://USER@HOST/DB); empty = no sink")
     sink_spool: str = _knob("", "folder where the sink keeps results while its database is down "
@@ -126,7 +130,7 @@ class ServiceConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_queue_delay_ms", "default_deadline_ms", "drain_grace_s"):
+        for name in ("max_queue_delay_ms", "default_deadline_ms", "drain_grace_s", "access_log_flush_ms"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("http_port", "grpc_port"):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import threading
 import time
 from typing import Any
 
@@ -57,12 +58,77 @@ def _json_text(value: dict[str, Any]) -> str:
     return orjson.dumps(value, default=str, option=options).decode()
 
 
-def configure_logging(level: str = "info") -> None:
-    """JSON lines on stderr for our loggers; uvicorn's own access log is off (we write ours)."""
-    handler = logging.StreamHandler(sys.stderr)
+class BatchedLineHandler(logging.StreamHandler):
+    """Request lines written in bursts: at most every `flush_s` seconds (or every `max_lines`), one
+    write for all of them; any other line (lifecycle events, warnings, errors) is written at once,
+    after the request lines before it, so the order stays.
+
+    Why: a server thread that makes a system call gives up the GIL, and while the model thread
+    runs Python it gets it back only at the next switch interval (5 ms). A write per request
+    line was one such wait per request on the event loop. At exit `logging.shutdown` flushes;
+    a killed process loses at most the last `flush_s` of request lines."""
+
+    def __init__(self, stream: Any, flush_s: float, max_lines: int = 512) -> None:
+        super().__init__(stream)
+        self.flush_s, self.max_lines = flush_s, max_lines
+        self._lines: list[str] = []
+        self._closed = threading.Event()
+        self.flusher: threading.Thread | None = None
+        if flush_s > 0:
+            self.flusher = threading.Thread(target=self._flush_every, name="riskscreen-log-flush",
+                                            daemon=True)
+            self.flusher.start()
+
+    def emit(self, record: logging.LogRecord) -> None:  # called with self.lock held
+        try:
+            line = self.format(record)
+        except Exception:  # noqa: BLE001 - logging's own rule: a bad record must not raise
+            self.handleError(record)
+            return
+        self._lines.append(line)
+        if (self.flush_s <= 0 or record.name != ACCESS_LOGGER or record.levelno >= logging.WARNING
+                or len(self._lines) >= self.max_lines):
+            self._write()
+
+    def flush(self) -> None:
+        with self.lock:
+            self._write()
+
+    def _write(self) -> None:
+        if self._lines:
+            text = "\n".join(self._lines) + "\n"
+            self._lines.clear()
+            try:
+                self.stream.write(text)
+            except Exception:  # noqa: BLE001 - a closed or full stream must not fail a request
+                return
+        if self.stream and hasattr(self.stream, "flush"):
+            try:
+                self.stream.flush()
+            except Exception:  # noqa: BLE001 - same
+                return
+
+    def close(self) -> None:
+        self.flush()
+        self._closed.set()  # ends the flushing thread
+        super().close()
+
+    def _flush_every(self) -> None:
+        while not self._closed.wait(self.flush_s):
+            if self._lines:
+                self.flush()
+
+
+def configure_logging(level: str = "info", access_flush_ms: float = 0.0) -> None:
+    """JSON lines on stderr for our loggers; uvicorn's own access log is off (we write ours).
+    `access_flush_ms` > 0 batches request lines (`BatchedLineHandler`)."""
+    handler = BatchedLineHandler(sys.stderr, access_flush_ms / 1000.0)
     handler.setFormatter(JsonLineFormatter())
     for name in ("riskscreen", "uvicorn.error"):
         lg = logging.getLogger(name)
+        for old in lg.handlers:
+            if isinstance(old, BatchedLineHandler):  # written out, and its thread ended
+                old.close()
         lg.handlers[:] = [handler]
         lg.setLevel(level.upper())
         lg.propagate = False

@@ -305,7 +305,7 @@ async def _as_coro(fn: Any, *args: Any) -> Any:
 
 def run(cfg: ServiceConfig) -> int:
     """Blocking entry point of `riskscreen serve`; the exit code (with --workers: the supervisor's)."""
-    configure_logging(cfg.log_level)
+    configure_logging(cfg.log_level, cfg.access_log_flush_ms)
     if cfg.workers > 1:
         from service.workers import supervise
 

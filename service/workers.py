@@ -158,7 +158,7 @@ def worker_main() -> None:
     from service.server import serve
 
     cfg = config_from_env(os.environ[CONFIG_ENV])
-    configure_logging(cfg.log_level)
+    configure_logging(cfg.log_level, cfg.access_log_flush_ms)
     index = int(os.environ.get(INDEX_ENV, "0"))
     try:
         asyncio.run(serve(cfg, reuse_port=True, worker=index))

@@ -471,3 +471,68 @@ def test_the_error_table_gives_every_answered_error_one_http_status_and_one_grpc
     assert (InputError.http_status, InputError.code) == (422, "INVALID_ARGUMENT")
     assert (errors.QueueFull.http_status, errors.QueueFull.code) == (503, "RESOURCE_EXHAUSTED")
     assert errors.QueueFull("full", 2.5).retry_after_s == 2.5 and errors.Draining("x").retry_after_s is None
+
+
+def test_request_log_lines_are_written_in_bursts_in_order():
+    """BatchedLineHandler: request lines wait for the next burst (one write), any other line is
+    written at once after the request lines before it; close() writes what is left."""
+    import io
+    import json
+    import logging
+
+    from service.logs import ACCESS_LOGGER, BatchedLineHandler, JsonFields, JsonLineFormatter
+
+    class CountingStream(io.StringIO):
+        writes = 0
+
+        def write(self, text):
+            CountingStream.writes += 1
+            return super().write(text)
+
+    stream = CountingStream()
+    handler = BatchedLineHandler(stream, flush_s=0.05)
+    handler.setFormatter(JsonLineFormatter())
+    access, events = logging.getLogger(ACCESS_LOGGER), logging.getLogger("riskscreen.service.t")
+    saved = [(lg, lg.handlers[:], lg.level, lg.propagate) for lg in (access, events)]
+    for lg in (access, events):
+        lg.handlers[:] = [handler]
+        lg.setLevel(logging.INFO)
+        lg.propagate = False
+    try:
+        for i in range(5):
+            access.info(JsonFields({"event": "request", "i": i}))
+        assert stream.getvalue() == ""  # held for the burst
+        events.info(JsonFields({"event": "draining"}))  # a lifecycle line: written now, after them
+        lines = [json.loads(x) for x in stream.getvalue().splitlines()]
+        assert [x.get("i", x["event"]) for x in lines] == [0, 1, 2, 3, 4, "draining"]
+        assert CountingStream.writes == 1
+        access.info(JsonFields({"event": "request", "i": 5}))
+        end = time.monotonic() + 5
+        while '"i":5' not in stream.getvalue():  # the flushing thread writes it within flush_s
+            assert time.monotonic() < end, "a held request line was never written"
+            time.sleep(0.01)
+        access.info(JsonFields({"event": "request", "i": 6}))
+        handler.close()
+        assert '"i":6' in stream.getvalue()
+        handler.flusher.join(5)
+        assert not handler.flusher.is_alive()  # close() ended the flushing thread
+    finally:
+        for lg, handlers, level, propagate in saved:
+            lg.handlers[:], lg.propagate = handlers, propagate
+            lg.setLevel(level)
+
+
+def test_request_log_lines_without_bursts_are_written_each_at_once():
+    import io
+    import json
+    import logging
+
+    from service.logs import ACCESS_LOGGER, BatchedLineHandler, JsonFields, JsonLineFormatter
+
+    stream = io.StringIO()
+    handler = BatchedLineHandler(stream, flush_s=0.0)
+    handler.setFormatter(JsonLineFormatter())
+    fields = JsonFields({"event": "request"})
+    record = logging.LogRecord(ACCESS_LOGGER, logging.INFO, __file__, 1, fields, None, None)
+    handler.handle(record)
+    assert json.loads(stream.getvalue())["event"] == "request"
