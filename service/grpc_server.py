@@ -16,8 +16,8 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection, reflection_pb2, reflection_pb2_grpc
 
-from service import grpc_stubs
-from service.convert import error_result, scored_to_result
+from service import grpc_stubs, wire
+from service.convert import error_result
 from service.core import InputError, QueueFull, ScoringCore
 from service.errors import MessageTooLarge, ServiceError
 from service.logs import log_request
@@ -133,9 +133,8 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                 )
             prepared = [self._prepare(m, i) for i, m in enumerate(request.segments)]
             scored = await self.core.score(prepared, _deadline(self.core, context))
-            response = pb2.ScoreResponse(
-                results=[scored_to_result(pb2, s, self.core.runtime.version) for s in scored]
-            )
+            version = self.core.runtime.version
+            response = wire.response_bytes([wire.result_bytes(s, version) for s in scored])
         except ServiceError as exc:  # one row of service.errors' table
             status, message = grpc.StatusCode[exc.code], str(exc)
             if isinstance(exc, InputError):
@@ -167,14 +166,15 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         return response
 
     async def _score_message(self, raw: bytes, deadline: float) -> Any:
-        """One stream message -> a Result (an error Result for anything wrong with it)."""
+        """One stream message -> its serialized Result (service.wire), or an error Result message
+        for anything wrong with it."""
         segment_id = ""
         try:
             message = _decode(pb2.Segment, raw, self.core.cfg.max_payload_bytes, "Segment")
             segment_id = message.id
             prepared = self._prepare(message, None)
             scored = await self.core.score_one(prepared, deadline)
-            return scored_to_result(pb2, scored, self.core.runtime.version)
+            return wire.result_bytes(scored, self.core.runtime.version)
         except ServiceError as exc:
             field = exc.field if isinstance(exc, InputError) else ""
             if isinstance(exc, InputError):
@@ -219,12 +219,12 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                 task = await pending.get()
                 if task is None:
                     break
-                result = await task
-                if result.HasField("error"):
+                result = await task  # a scored segment's bytes (service.wire), or an error Result
+                if isinstance(result, bytes):
+                    core.metrics.requests.labels("grpc-stream", "OK").inc()
+                else:
                     counts["errors"] += 1
                     core.metrics.requests.labels("grpc-stream", result.error.code).inc()
-                else:
-                    core.metrics.requests.labels("grpc-stream", "OK").inc()
                 yield result
             # every owed result is sent; now say why the stream ends
             await asyncio.wait({reader})  # it has put its end marker: done, or a step from it
@@ -273,10 +273,10 @@ def _method_handlers(scorer: RiskScorer) -> dict[str, Any]:
     """RiskScorer's methods with raw-bytes requests (decoded by the handlers themselves)."""
     return {
         "Score": grpc.unary_unary_rpc_method_handler(
-            scorer.Score, request_deserializer=None, response_serializer=pb2.ScoreResponse.SerializeToString
+            scorer.Score, request_deserializer=None, response_serializer=wire.serialize
         ),
         "ScoreStream": grpc.stream_stream_rpc_method_handler(
-            scorer.ScoreStream, request_deserializer=None, response_serializer=pb2.Result.SerializeToString
+            scorer.ScoreStream, request_deserializer=None, response_serializer=wire.serialize
         ),
     }
 

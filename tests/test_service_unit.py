@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 
 import numpy as np
@@ -536,3 +537,35 @@ def test_request_log_lines_without_bursts_are_written_each_at_once():
     record = logging.LogRecord(ACCESS_LOGGER, logging.INFO, __file__, 1, fields, None, None)
     handler.handle(record)
     assert json.loads(stream.getvalue())["event"] == "request"
+
+
+def test_hand_written_result_bytes_equal_the_protobuf_serialisation(test_model):
+    """service.wire writes Result messages without protobuf objects: the bytes must equal
+    SerializeToString() of scored_to_result's message, on scored segments and on results with the
+    edge cases of proto3's default rule (+0.0 and "" and False left out, -0.0 and NaN written)."""
+    import copy
+
+    from service import grpc_stubs, wire
+    from service.convert import scored_to_result
+    from service.core import ScoredSegment
+
+    pb2, _ = grpc_stubs.load()
+    rt = ModelRuntime(test_model, providers=("CPUExecutionProvider",))
+    _, segs = _segments(6)
+    results = rt.score(segs, top_k=3)
+    edge = copy.deepcopy(results[1])
+    edge.update(id="ünïcode-id", driver="", counterpart="", peak_t_s=math.nan, score=0.0, calibrated=False,
+                risk_peak=-0.0)
+    edge["agents"][0].update(valid=False, conflict_probability=0.0, id="")
+    edge["agents"][0]["probabilities"] = np.zeros_like(edge["agents"][0]["probabilities"])
+    cases = [ScoredSegment(r, 1.5, 7.25) for r in results] + [ScoredSegment(edge, 0.0, -0.0)]
+    assert wire._agents_fast(results[1]["agents"]) is not None  # the numpy layout, and
+    assert wire._agents_fast(edge["agents"]) is None  # the general path (a +0.0 probability): both met
+    for scored in cases:
+        want = scored_to_result(pb2, scored, "v-test").SerializeToString()
+        assert wire.result_bytes(scored, "v-test") == want
+    many = [wire.result_bytes(s, "") for s in cases]
+    assert wire.response_bytes(many) == pb2.ScoreResponse(
+        results=[scored_to_result(pb2, s, "") for s in cases]).SerializeToString()
+    assert wire.serialize(b"raw") == b"raw"
+    assert wire.serialize(pb2.Result(id="x")) == pb2.Result(id="x").SerializeToString()
