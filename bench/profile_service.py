@@ -5,8 +5,8 @@
 
 Runs, in this process and one thread, what a server does per request: HTTP (orjson body ->
 validation -> features -> onnxruntime -> decoding -> result JSON -> orjson) and gRPC (parse the
-serialized request -> validation -> ... -> Result message -> serialize), batch size 1, under
-pyinstrument (`pip install pyinstrument`, in the `dev` extra), and prints the profile plus the
+serialized request -> validation -> ... -> Result bytes, as service.wire writes them), batch
+size 1, under pyinstrument (`pip install pyinstrument`, in the `dev` extra), and prints the profile plus the
 mean CPU milliseconds per segment of each stage (process CPU time, so less disturbed by other
 load than wall time; taken in a second, unprofiled pass).
 """
@@ -40,9 +40,10 @@ def main() -> None:
     import orjson
     from service_support import real_segments
 
+    from service import wire
     from service.client import pb2
     from service.config import load_service_config
-    from service.convert import dict_to_segment, scored_to_result
+    from service.convert import dict_to_segment
     from service.core import ScoredSegment, ScoringCore
     from service.grpc_server import RiskScorer
     from service.http_app import dump_json
@@ -54,7 +55,7 @@ def main() -> None:
     runtime = ModelRuntime(model, providers=("CPUExecutionProvider",))
     segments = real_segments(Path(args.recording), args.segments)
     bodies = [orjson.dumps(s) for s in segments]
-    wire = [pb2.ScoreRequest(segments=[dict_to_segment(pb2, s)]).SerializeToString() for s in segments]
+    requests_pb = [pb2.ScoreRequest(segments=[dict_to_segment(pb2, s)]).SerializeToString() for s in segments]
 
     async def build() -> ScoringCore:
         return ScoringCore(cfg, runtime, Metrics())
@@ -80,15 +81,11 @@ def main() -> None:
         req = timed("grpc: ParseFromString", pb2.ScoreRequest.FromString, raw)
         prepared = timed("grpc: validate + convert", lambda: [scorer._prepare(m, 0) for m in req.segments])
         results = timed(MODEL_STAGE, runtime.score, [p[0] for p in prepared], core.top_k)
-        resp = timed(
-            "grpc: scored_to_result",
-            lambda: pb2.ScoreResponse(
-                results=[scored_to_result(pb2, ScoredSegment(r, 0.0, 0.0), runtime.version) for r in results]
-            ),
-        )
-        return timed("grpc: SerializeToString", resp.SerializeToString)
+        parts = timed("grpc: result bytes (service.wire)", lambda: [
+            wire.result_bytes(ScoredSegment(r, 0.0, 0.0), runtime.version) for r in results])
+        return timed("grpc: response bytes", wire.response_bytes, parts)
 
-    for b, w in zip(bodies[:4], wire[:4], strict=True):  # warm the shapes used
+    for b, w in zip(bodies[:4], requests_pb[:4], strict=True):  # warm the shapes used
         http_one(b)
         grpc_one(w)
     try:
@@ -100,7 +97,7 @@ def main() -> None:
         prof = Profiler(interval=0.0005)
         prof.start()
         for _ in range(args.rounds):
-            for b, w in zip(bodies, wire, strict=True):
+            for b, w in zip(bodies, requests_pb, strict=True):
                 http_one(b)
                 grpc_one(w)
         prof.stop()
@@ -110,7 +107,7 @@ def main() -> None:
     stages.clear()
     n = 0
     for _ in range(args.rounds):
-        for b, w in zip(bodies, wire, strict=True):
+        for b, w in zip(bodies, requests_pb, strict=True):
             http_one(b)
             grpc_one(w)
             n += 1
@@ -118,7 +115,7 @@ def main() -> None:
     for name, s in sorted(stages.items()):
         share = 2 if name.startswith("model") else 1  # the model stage ran for both protocols
         print(f"  {name:40s} {1000 * s / (n * share):7.2f}")
-    requests = [pb2.ScoreRequest.FromString(w) for w in wire]
+    requests = [pb2.ScoreRequest.FromString(w) for w in requests_pb]
     compare_validation(core, [orjson.loads(b) for b in bodies], requests)
 
 

@@ -110,15 +110,8 @@ def _agents_fast(agents: list[dict[str, Any]]) -> list[bytes] | None:
     n, k, f = traj.shape[:3]
     if f == 0 or k == 0 or risk.shape[1] == 0 or ((probs == 0.0) & ~np.signbit(probs)).any():
         return None
-    arr_len = _varint(8 * f)
-    body = 1 + 8 + 2 * (1 + len(arr_len) + 8 * f)  # probability, x, y
-    rec = np.dtype([("key", "u1", (len(_TRAJ_KEY),)), ("len", "u1", (len(_varint(body)),)), ("pk", "u1"),
-                    ("p", _LE_DOUBLES), ("xk", "u1"), ("xl", "u1", (len(arr_len),)), ("x", _LE_DOUBLES, (f,)),
-                    ("yk", "u1"), ("yl", "u1", (len(arr_len),)), ("y", _LE_DOUBLES, (f,))])
-    block = np.empty((n, k), dtype=rec)
-    block["key"], block["len"] = np.frombuffer(_TRAJ_KEY, "u1"), np.frombuffer(_varint(body), "u1")
-    block["pk"], block["xk"], block["yk"] = _P_KEY[0], _X_KEY[0], _Y_KEY[0]
-    block["xl"] = block["yl"] = np.frombuffer(arr_len, "u1")
+    rec, template = _trajectory_record(f)
+    block = np.repeat(template, n * k).reshape(n, k)  # keys and lengths in place
     block["p"], block["x"], block["y"] = probs, traj[..., 0], traj[..., 1]
     trajectories = block.tobytes()
     step = k * rec.itemsize
@@ -134,6 +127,27 @@ def _agents_fast(agents: list[dict[str, Any]]) -> list[bytes] | None:
         _double_field(_AGENT["conflict_probability"], a["conflict_probability"], parts)
         out.append(b"".join(parts))
     return out
+
+
+_RECORDS: dict[int, tuple[np.dtype, np.ndarray]] = {}
+
+
+def _trajectory_record(f: int) -> tuple[np.dtype, np.ndarray]:
+    """The packed layout of one AgentResult.trajectories field with F-point trajectories (key,
+    length, then the Trajectory: probability, x, y), and one record with its keys and lengths."""
+    if f not in _RECORDS:
+        arr_len = _varint(8 * f)
+        body = 1 + 8 + 2 * (1 + len(arr_len) + 8 * f)  # probability, x, y
+        rec = np.dtype([("key", "u1", (len(_TRAJ_KEY),)), ("len", "u1", (len(_varint(body)),)), ("pk", "u1"),
+                        ("p", _LE_DOUBLES), ("xk", "u1"), ("xl", "u1", (len(arr_len),)),
+                        ("x", _LE_DOUBLES, (f,)), ("yk", "u1"), ("yl", "u1", (len(arr_len),)),
+                        ("y", _LE_DOUBLES, (f,))])
+        template = np.zeros(1, dtype=rec)
+        template["key"], template["len"] = np.frombuffer(_TRAJ_KEY, "u1"), np.frombuffer(_varint(body), "u1")
+        template["pk"], template["xk"], template["yk"] = _P_KEY[0], _X_KEY[0], _Y_KEY[0]
+        template["xl"] = template["yl"] = np.frombuffer(arr_len, "u1")
+        _RECORDS[f] = (rec, template)
+    return _RECORDS[f]
 
 
 _TRAJ_KEY, _RISK_KEY = _len_key(_AGENT["trajectories"]), _len_key(_AGENT["risk"])
