@@ -76,7 +76,10 @@ class ServiceConfig:
         ("CUDAExecutionProvider", "CPUExecutionProvider"),
         "onnxruntime providers in order of preference; the first available one is used",
     )
-    intra_op_threads: int = _knob(0, "onnxruntime intra-op threads (0 = onnxruntime's default)")
+    intra_op_threads: int = _knob(
+        0, "onnxruntime intra-op threads per worker (0 = the cores less one, left to the event loop; "
+        "with --workers N, the cores / N)"
+    )
     intra_op_spinning: bool = _knob(
         False, "let onnxruntime's intra-op threads spin-wait between operators (off: they sleep, leaving "
         "the CPU to the event loop; spinning is faster only on otherwise idle cores)"
@@ -242,3 +245,12 @@ def settings_table() -> str:
         flag = "--" + name.replace("_", "-")
         rows.append(f"| `{flag}` | `{env_var(name)}` | `{_default_text(name)}` | {knob_help(name)} |")
     return "\n".join(rows)
+
+
+def default_intra_op_threads(workers: int, cores: int | None = None) -> int:
+    """onnxruntime threads per worker when --intra-op-threads is 0. One worker leaves a core to its
+    event loop (on 2 cores one thread: the second one mostly waited for the event loop's core, and
+    every parallel operator waited for it; docs/SERVICE.md, "Session options"); N workers split
+    the cores."""
+    cores = cores or os.cpu_count() or 1
+    return max(1, cores - 1) if workers <= 1 else max(1, cores // workers)

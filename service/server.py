@@ -23,7 +23,7 @@ from typing import Any
 
 import uvicorn
 
-from service.config import ServiceConfig
+from service.config import ServiceConfig, default_intra_op_threads
 from service.logs import configure_logging, log_event
 from service.metrics import Metrics
 from service.security import uvicorn_tls
@@ -98,7 +98,7 @@ async def serve(
     runtime = ModelRuntime(
         cfg.model,
         providers=cfg.providers,
-        intra_op_threads=cfg.intra_op_threads,
+        intra_op_threads=cfg.intra_op_threads or default_intra_op_threads(1),
         intra_op_spinning=cfg.intra_op_spinning,
         io_binding=cfg.io_binding,
         max_batch_segments=cfg.max_batch_segments,

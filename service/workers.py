@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from service.config import ServiceConfig
+from service.config import ServiceConfig, default_intra_op_threads
 from service.logs import configure_logging, log_event
 from service.sockets import bound_socket
 
@@ -87,7 +87,7 @@ def supervise(cfg: ServiceConfig) -> int:
     reserved = [reserve_port(cfg.host, cfg.http_port), reserve_port(cfg.host, cfg.grpc_port)]
     http_port, grpc_port = (s.getsockname()[1] for s in reserved)
     metrics_dir = tempfile.mkdtemp(prefix="riskscreen-metrics-")
-    threads = cfg.intra_op_threads or max(1, (os.cpu_count() or 1) // n)  # split the cores
+    threads = cfg.intra_op_threads or default_intra_op_threads(n)  # split the cores
     worker_cfg = dataclasses.replace(
         cfg, http_port=http_port, grpc_port=grpc_port, workers=1, intra_op_threads=threads
     )

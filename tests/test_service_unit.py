@@ -569,3 +569,14 @@ def test_hand_written_result_bytes_equal_the_protobuf_serialisation(test_model):
         results=[scored_to_result(pb2, s, "") for s in cases]).SerializeToString()
     assert wire.serialize(b"raw") == b"raw"
     assert wire.serialize(pb2.Result(id="x")) == pb2.Result(id="x").SerializeToString()
+
+
+def test_default_onnxruntime_threads_leave_a_core_to_the_event_loop():
+    from service.config import default_intra_op_threads
+
+    assert default_intra_op_threads(1, cores=2) == 1
+    assert default_intra_op_threads(1, cores=16) == 15
+    assert default_intra_op_threads(1, cores=1) == 1
+    assert default_intra_op_threads(2, cores=2) == 1
+    assert default_intra_op_threads(4, cores=16) == 4
+    assert default_intra_op_threads(3, cores=2) == 1
