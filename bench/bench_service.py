@@ -31,7 +31,9 @@ run by run. Closed loops come from wrk (HTTP) and h2load (gRPC) when both are in
 (`apt-get install wrk nghttp2-client`; `--load-generator`), which barely use CPU, each sending
 one real segment (the median-sized one) on every request, and the references then use that
 segment too; otherwise from this process (asyncio, cycling through the segments), as are the
-Poisson open loops. The servers run as separate processes (`python -m service serve`); only loopback
+Poisson open loops. `--map-source map_id` sends segments that name their recording's map
+instead of carrying polylines (servers and references load it with `--maps`), the issue's
+second way of sending a map. The servers run as separate processes (`python -m service serve`); only loopback
 addresses are used, and every level is bounded in requests and seconds.
 """
 
@@ -397,6 +399,20 @@ OPEN_LOOP_CLIENTS = 16  # connections of the native open loop (each far below on
 GRPC_SCORE_PATH = "/riskscreen.v1.RiskScorer/Score"
 
 
+def by_map_id(recording: Path, segments: list[dict]) -> tuple[Path, list[dict]]:
+    """The segments naming their recording's map by map_id instead of carrying polylines, and a
+    folder holding only that map (for --maps: the server crops the whole map per segment)."""
+    from model.maps import MAP_SUFFIX, find_map
+
+    scenario = recording.parent.name
+    found = find_map(scenario, recording, None)
+    if found is None:
+        raise SystemExit(f"--map-source map_id: no map found for {scenario}")
+    folder = Path(tempfile.mkdtemp(prefix="bench-maps-"))
+    (folder / f"{scenario}{MAP_SUFFIX}").symlink_to(Path(found).resolve())
+    return folder, [{**{k: v for k, v in seg.items() if k != "map"}, "map_id": scenario} for seg in segments]
+
+
 def median_segment(segments: list[dict]) -> dict:
     """The median-sized segment (by agents; the first of equals), which the native loads send."""
     return sorted(segments, key=lambda s: len(s["agents"]))[len(segments) // 2]
@@ -540,22 +556,25 @@ class Reference:
     features, and the whole in-process pipeline (model.features + onnxruntime + decode_outputs,
     what the server's model thread runs)."""
 
-    def __init__(self, model: Path, segments: list[dict], buckets: dict) -> None:
-        from service.config import load_service_config
-        from service.core import ScoringCore
+    def __init__(self, model: Path, segments: list[dict], buckets: dict,
+                 maps_dir: Path | None = None) -> None:
+        from service.config import default_intra_op_threads, load_service_config
+        from service.core import ScoringCore, load_maps
         from service.metrics import Metrics
         from service.runtime import ModelRuntime, pick_bucket
 
         self.rt = ModelRuntime(
             model,
             providers=("CPUExecutionProvider",),
+            intra_op_threads=default_intra_op_threads(1),  # as a one-worker server sets them
             max_batch_segments=buckets["max_batch"],
             batch_buckets=buckets["batch"],
             agent_buckets=buckets["agents"],
             polyline_buckets=buckets["polylines"],
         )
         self.core = ScoringCore(
-            load_service_config(overrides={"model": str(model)}, environ={}), self.rt, Metrics()
+            load_service_config(overrides={"model": str(model)}, environ={}), self.rt, Metrics(),
+            maps=load_maps(str(maps_dir)) if maps_dir is not None else None,
         )
         segs = [self.core.prepare(s)[0] for s in segments]
         self.segs = sorted(segs, key=lambda s: pick_bucket(s.num_agents, self.rt.buckets.agents))
@@ -638,6 +657,9 @@ def main() -> None:
     ap.add_argument("--max-queue-delay-ms", type=float, default=2.0)
     ap.add_argument("--workers-concurrency", type=int, default=32, help="clients of the 1 vs 2 workers runs")
     ap.add_argument("--skip", default="", help="leave out (comma list): batching-off, half-load, workers")
+    ap.add_argument("--map-source", choices=("inline", "map_id"), default="inline",
+                    help="segments carry their (prepared) map polylines inline, or name the recording's "
+                         "map by map_id (the servers and the references load it with --maps)")
     ap.add_argument("--quick", action="store_true", help="200 requests, 3 s, 1 repeat per level")
     ap.add_argument("--load-generator", choices=("auto", "native", "python"), default="auto",
                     help="closed loops from wrk + h2load (native), this process (python), or native "
@@ -653,6 +675,9 @@ def main() -> None:
     from service_support import real_segments
 
     segments = real_segments(Path(args.recording), args.segments)
+    maps_dir = None
+    if args.map_source == "map_id":
+        maps_dir, segments = by_map_id(Path(args.recording), segments)
     agents = [len(s["agents"]) for s in segments]
     args.native = native_load(args.load_generator, segments)
     if args.native is not None:  # the references and the open loops use its one segment as well
@@ -662,16 +687,19 @@ def main() -> None:
         f"model {model.name}, {len(segments)} real segments from {Path(args.recording).name} "
         f"(agents per segment: median {statistics.median(agents)}, max {max(agents)}), "
         f"cpu cores {os.cpu_count()}, load average at start {os.getloadavg()[0]:.1f}; closed loops from "
-        f"{generator}",
+        f"{generator}; maps {'by map_id' if maps_dir else 'inline'}",
         flush=True,
     )
     buckets = server_buckets(args.max_batch_segments)
     on = ["--max-batch-segments", str(args.max_batch_segments)]
     on += ["--max-queue-delay-ms", str(args.max_queue_delay_ms)]
     settings = {"on": on, "off": ["--max-batch-segments", "1", "--max-queue-delay-ms", "0"]}
+    if maps_dir is not None:
+        on += ["--maps", str(maps_dir)]
+        settings["off"] += ["--maps", str(maps_dir)]
     if "batching-off" in skip:
         del settings["off"]
-    reference = Reference(model, segments, buckets)
+    reference = Reference(model, segments, buckets, maps_dir)
     rows: list[dict] = []
     half: list[dict] = []
     workers: list[dict] = []
