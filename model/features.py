@@ -280,8 +280,7 @@ def _nearest_polylines(res: np.ndarray, agent_xy: np.ndarray, origin: np.ndarray
     """Indices (sorted) of the `count` resampled polylines res (M, P, 2) nearest to the agents'
     positions (or to the origin without agents); ties keep input order."""
     if len(agent_xy):
-        gap = np.hypot(res[:, :, None, 0] - agent_xy[:, 0], res[:, :, None, 1] - agent_xy[:, 1])
-        d = gap.min(axis=(1, 2))
+        d = polyline_kernels.nearest_gaps(res, agent_xy)  # min of hypot over (M, P, agents), compiled
     else:
         d = np.hypot(res[..., 0] - origin[0], res[..., 1] - origin[1]).min(axis=1)
     return np.sort(np.argsort(d, kind="stable")[:count])

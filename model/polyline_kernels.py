@@ -1,5 +1,6 @@
 """Compiled (numba) forms of the map-feature steps that touch every point a segment sends:
-dropping repeated points and clipping to the disk, arc lengths, and cutting interval pieces.
+dropping repeated points and clipping to the disk, arc lengths, cutting interval pieces, and the
+distance from every resampled polyline to the agents (which polylines a full map keeps).
 
 Why compiled: a segment's map arrives as tens of thousands of points, most of them outside the
 disk, and the service builds features for batches of one or two segments. The vectorised forms
@@ -202,6 +203,33 @@ def interval_points(points: np.ndarray, offsets: np.ndarray, piece: np.ndarray, 
     return out, out_off
 
 
+@compiled
+def _nearest_gap_loop(res, agent_xy, out):
+    for m in range(res.shape[0]):
+        best = math.inf
+        for p in range(res.shape[1]):
+            for a in range(agent_xy.shape[0]):
+                gap = math.hypot(res[m, p, 0] - agent_xy[a, 0], res[m, p, 1] - agent_xy[a, 1])
+                if gap < best or gap != gap:  # NaN wins, as in numpy's min
+                    best = gap
+        out[m] = best
+
+
+def nearest_gaps(res: np.ndarray, agent_xy: np.ndarray) -> np.ndarray:
+    """(M,) least distance from any of the P points of each resampled polyline res (M, P, 2) to
+    any agent position agent_xy (A, 2), A >= 1: the min over an (M, P, A) grid of hypot, without
+    the grid."""
+    res = np.ascontiguousarray(res, dtype=np.float64)
+    agent_xy = np.ascontiguousarray(agent_xy, dtype=np.float64)
+    if res.ndim != 3 or res.shape[2] != 2 or agent_xy.ndim != 2 or agent_xy.shape[1] != 2 or (
+            not len(agent_xy)):
+        raise ValueError(f"nearest_gaps needs (M, P, 2) points and (A >= 1, 2) agents, got {res.shape}, "
+                         f"{agent_xy.shape}")
+    out = np.empty(res.shape[0])
+    _nearest_gap_loop(res, agent_xy, out)
+    return out
+
+
 def _f64_points(points: np.ndarray) -> np.ndarray:
     points = np.ascontiguousarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 2:
@@ -223,3 +251,4 @@ def warm_up() -> None:
     cp, co, _ = clip_to_disks(pts, off, np.zeros((1, 2)), 20.0, 21.0)
     segment_arc(cp, co, np.zeros(len(co) - 1, dtype=np.int64))
     interval_points(cp, co, np.array([0]), np.array([1.0]), np.array([5.0]))
+    nearest_gaps(np.zeros((1, 2, 2)), np.ones((1, 2)))

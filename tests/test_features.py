@@ -870,3 +870,21 @@ def test_compiled_map_loops_refuse_arrays_they_would_read_past():
         K.interval_points(pts, np.array([0, 4]), np.array([1]), np.array([0.0]), np.array([1.0]))
     with pytest.raises(IndexError):
         K.interval_points(pts, np.array([0, 0, 4]), np.array([0]), np.array([0.0]), np.array([1.0]))
+
+
+def test_compiled_nearest_gaps_equal_the_numpy_grid():
+    """The distance that picks which polylines a segment keeps: the compiled loop against the
+    (M, P, agents) grid of hypot it replaced, bit for bit, NaN propagating as numpy's min does."""
+    from model import polyline_kernels as K
+
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        res = rng.normal(0, 40, (int(rng.integers(1, 90)), CFG.polyline_points, 2))
+        agents = rng.normal(0, 30, (int(rng.integers(1, 12)), 2))
+        grid = np.hypot(res[:, :, None, 0] - agents[:, 0], res[:, :, None, 1] - agents[:, 1]).min(axis=(1, 2))
+        assert np.array_equal(K.nearest_gaps(res, agents), grid)
+    res[0, 3, 1] = np.nan
+    got = K.nearest_gaps(res, agents)
+    assert np.isnan(got[0]) and np.isfinite(got[1:]).all()
+    with pytest.raises(ValueError, match="agents"):
+        K.nearest_gaps(res, np.zeros((0, 2)))
