@@ -203,15 +203,37 @@ def interval_points(points: np.ndarray, offsets: np.ndarray, piece: np.ndarray, 
     return out, out_off
 
 
+NEAR_TIE_REL = 1e-9  # squared distances this close to a polyline's least one get their exact hypot
+
+
 @compiled
 def _nearest_gap_loop(res, agent_xy, out):
+    """Per polyline, the least hypot over its points and the agents. hypot is slow, so a first pass
+    finds the least squared distance and only entries within NEAR_TIE_REL of it (rounding cannot
+    reorder values further apart) get the exact hypot, whose minimum is numpy's bit for bit."""
     for m in range(res.shape[0]):
+        least_sq = math.inf
+        has_nan = False
+        for p in range(res.shape[1]):
+            for a in range(agent_xy.shape[0]):
+                dx, dy = res[m, p, 0] - agent_xy[a, 0], res[m, p, 1] - agent_xy[a, 1]
+                sq = dx * dx + dy * dy
+                if sq < least_sq:
+                    least_sq = sq
+                elif sq != sq:
+                    has_nan = True
+        if has_nan:
+            out[m] = math.nan  # numpy's min propagates NaN
+            continue
+        bound = least_sq * (1.0 + NEAR_TIE_REL) if least_sq < math.inf else math.inf
         best = math.inf
         for p in range(res.shape[1]):
             for a in range(agent_xy.shape[0]):
-                gap = math.hypot(res[m, p, 0] - agent_xy[a, 0], res[m, p, 1] - agent_xy[a, 1])
-                if gap < best or gap != gap:  # NaN wins, as in numpy's min
-                    best = gap
+                dx, dy = res[m, p, 0] - agent_xy[a, 0], res[m, p, 1] - agent_xy[a, 1]
+                if dx * dx + dy * dy <= bound:
+                    gap = math.hypot(dx, dy)
+                    if gap < best:
+                        best = gap
         out[m] = best
 
 

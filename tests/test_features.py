@@ -873,14 +873,20 @@ def test_compiled_map_loops_refuse_arrays_they_would_read_past():
 
 
 def test_compiled_nearest_gaps_equal_the_numpy_grid():
-    """The distance that picks which polylines a segment keeps: the compiled loop against the
-    (M, P, agents) grid of hypot it replaced, bit for bit, NaN propagating as numpy's min does."""
+    """The distance that picks which polylines a segment keeps: the compiled loop (squared
+    distances first, the exact hypot only near the least) against the (M, P, agents) grid of hypot
+    it replaced, bit for bit, NaN propagating as numpy's min does."""
     from model import polyline_kernels as K
 
     rng = np.random.default_rng(8)
-    for _ in range(20):
-        res = rng.normal(0, 40, (int(rng.integers(1, 90)), CFG.polyline_points, 2))
-        agents = rng.normal(0, 30, (int(rng.integers(1, 12)), 2))
+    for trial in range(300):  # scales from mm to 10 km, rounded points (exact ties), zero distances
+        scale = 10 ** rng.uniform(-3, 4)
+        res = rng.normal(0, 40, (int(rng.integers(1, 90)), CFG.polyline_points, 2)) * scale
+        agents = rng.normal(0, 30, (int(rng.integers(1, 12)), 2)) * scale
+        if trial % 5 == 0:
+            res, agents = np.round(res), np.round(agents)
+        if trial % 7 == 0:
+            agents[0] = res[0, 0]
         grid = np.hypot(res[:, :, None, 0] - agents[:, 0], res[:, :, None, 1] - agents[:, 1]).min(axis=(1, 2))
         assert np.array_equal(K.nearest_gaps(res, agents), grid)
     res[0, 3, 1] = np.nan
