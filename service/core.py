@@ -204,6 +204,13 @@ class ScoringCore:
         prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
         return [self.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
 
+    def prepare_wire(self, raw: bytes, start: int = 0,
+                     length: int | None = None) -> tuple[Segment, int] | None:
+        """Segment message bytes -> (ValidatedSegment, agents) read straight from the bytes, or None:
+        then decode them and call `prepare_message`, which answers (or names the error)."""
+        seg = self.validator.from_wire(raw, start, length)
+        return None if seg is None else (seg, seg.num_agents)
+
     def prepare_message(self, message: Any, index: int | None = None) -> tuple[Segment, int]:
         """A riskscreen.v1.Segment message -> (ValidatedSegment, agents); InputError naming the
         field (prefixed `segments[index].` inside a unary request)."""

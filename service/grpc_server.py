@@ -16,7 +16,7 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection, reflection_pb2, reflection_pb2_grpc
 
-from service import grpc_stubs, wire
+from service import grpc_stubs, wire, wire_read
 from service.convert import error_result
 from service.core import InputError, QueueFull, ScoringCore
 from service.errors import MessageTooLarge, ServiceError
@@ -114,6 +114,24 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
     def _prepare(self, message: Any, index: int | None) -> tuple[Any, int]:
         return self.core.prepare_message(message, index)
 
+    def _prepare_request_bytes(self, raw: bytes) -> list[tuple[Any, int]] | None:
+        """Every segment of ScoreRequest bytes validated straight from the bytes (service.wire_read),
+        or None when any one is not: the caller then parses the request with protobuf, so that
+        answers and errors are the message path's."""
+        cfg = self.core.cfg
+        if len(raw) > cfg.max_payload_bytes:
+            return None
+        spans = wire_read.split_request(raw, cfg.max_segments_per_request)
+        if not spans:
+            return None
+        prepared = []
+        for start, length in spans:
+            one = self.core.prepare_wire(raw, start, length)
+            if one is None:
+                return None
+            prepared.append(one)
+        return prepared
+
     async def Score(self, raw: bytes, context: grpc.aio.ServicerContext) -> Any:
         rid = _request_id(context)
         await context.send_initial_metadata(((REQUEST_ID_KEY, rid),))
@@ -122,16 +140,16 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         trailers: tuple[tuple[str, str], ...] = ()
         n = 0
         try:
-            request = _decode(pb2.ScoreRequest, raw, self.core.cfg.max_payload_bytes, "ScoreRequest")
-            n = len(request.segments)
-            if n == 0:
-                raise InputError.one("segments", "at least one segment is required")
-            if n > self.core.cfg.max_segments_per_request:
-                raise InputError.one(
-                    "segments",
-                    f"{n} segments exceed max_segments_per_request={self.core.cfg.max_segments_per_request}",
-                )
-            prepared = [self._prepare(m, i) for i, m in enumerate(request.segments)]
+            prepared = self._prepare_request_bytes(raw)
+            if prepared is None:  # not in plain form, or not certainly valid: through protobuf
+                request = _decode(pb2.ScoreRequest, raw, self.core.cfg.max_payload_bytes, "ScoreRequest")
+                n, most = len(request.segments), self.core.cfg.max_segments_per_request
+                if n == 0:
+                    raise InputError.one("segments", "at least one segment is required")
+                if n > most:
+                    raise InputError.one("segments", f"{n} segments exceed max_segments_per_request={most}")
+                prepared = [self._prepare(m, i) for i, m in enumerate(request.segments)]
+            n = len(prepared)
             scored = await self.core.score(prepared, _deadline(self.core, context))
             version = self.core.runtime.version
             response = wire.response_bytes([wire.result_bytes(s, version) for s in scored])
@@ -170,9 +188,13 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         for anything wrong with it."""
         segment_id = ""
         try:
-            message = _decode(pb2.Segment, raw, self.core.cfg.max_payload_bytes, "Segment")
-            segment_id = message.id
-            prepared = self._prepare(message, None)
+            prepared = self.core.prepare_wire(raw) if len(raw) <= self.core.cfg.max_payload_bytes else None
+            if prepared is not None:
+                segment_id = prepared[0].id
+            else:  # through protobuf (see _prepare_request_bytes)
+                message = _decode(pb2.Segment, raw, self.core.cfg.max_payload_bytes, "Segment")
+                segment_id = message.id
+                prepared = self._prepare(message, None)
             scored = await self.core.score_one(prepared, deadline)
             return wire.result_bytes(scored, self.core.runtime.version)
         except ServiceError as exc:
@@ -185,6 +207,7 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
             return error_result(pb2, segment_id, exc.code, str(exc), field)
         except Exception:  # noqa: BLE001 - one bad message must not end the stream
             log.exception("unhandled error in a ScoreStream message")
+            segment_id = segment_id or _leading_id(raw)  # the failure may come before the id is read
             return error_result(pb2, segment_id, "INTERNAL", "internal error scoring this message")
 
     async def ScoreStream(self, request_iterator: Any, context: grpc.aio.ServicerContext):

@@ -66,6 +66,14 @@ def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
     return sock
 
 
+def _warm_up(runtime: Any) -> None:
+    """Every shape bucket and compiled loop once before ready: the model's, and the gRPC reader's."""
+    from service import wire_read
+
+    runtime.warm_up()
+    wire_read.warm_up()
+
+
 def freeze_startup_heap() -> None:
     """Move everything alive after start-up (modules, numba's and onnxruntime's Python objects, the
     app) out of the garbage collector's sight, so that its full collections scan only what requests
@@ -163,7 +171,7 @@ async def serve(
     with metrics.timing_gc():  # riskscreen_gc_pause_seconds, while this server runs
         try:
             if cfg.warmup and not stop.is_set():
-                warm = loop.run_in_executor(None, runtime.warm_up)
+                warm = loop.run_in_executor(None, _warm_up, runtime)
                 await asyncio.wait({warm, loop.create_task(stop.wait())}, return_when=asyncio.FIRST_COMPLETED)
                 if warm.done():
                     warm.result()

@@ -7,7 +7,9 @@ repeated doubles are read straight into numpy with `np.fromiter` (upb's repeated
 expose no buffer, so `np.frombuffer` cannot take them; `np.fromiter` with the count is 2.5x
 faster than `np.asarray` on them: 1.8 vs 4.6 us for 10 values). A segment that passes is a
 `model.features.ValidatedSegment` (normalised exactly as `validate_segment` would, so
-`build_features` does not check it again).
+`build_features` does not check it again). gRPC segments are first read straight from their
+bytes (`from_wire`, service/wire_read.py: no message objects at all); what that reader does not
+take goes through protobuf and `from_proto`.
 
 Anything these checks do not accept with certainty (a bad value, an unexpected type, an unknown
 map_id, ...) returns None, and the caller runs the reference path (pydantic, then
@@ -27,6 +29,7 @@ import numpy as np
 
 from model.features import POLYLINE_TYPES, Polyline, ValidatedSegment, scene_origin
 from risk_labels.types import normalise_agent_type
+from service import wire_read
 from service.schemas import MAX_ID_CHARS, MAX_SIZE_M, MAX_SPEED_MS, InputLimits
 
 ARRAY_FIELDS = ("x", "y", "vx", "vy", "heading")
@@ -73,6 +76,24 @@ class FastValidator:
     def from_proto(self, m: Any) -> ValidatedSegment | None:
         """A riskscreen.v1.Segment message -> ValidatedSegment, or None (use the reference path)."""
         return self._attempt(self._proto, m)
+
+    def from_wire(self, raw: bytes, start: int = 0, length: int | None = None) -> ValidatedSegment | None:
+        """Segment message bytes raw[start:start + length] -> ValidatedSegment, read without a
+        message object (service.wire_read), or None: then parse the bytes with protobuf and call
+        `from_proto` (which takes the reference path for anything it does not accept). Not
+        counted as deferred: the message path that follows counts."""
+        lim = self.limits
+        w = wire_read.read_segment(raw, start, len(raw) - start if length is None else length, lim.max_agents,
+                                   lim.max_polylines, lim.dt)
+        if w is None:
+            return None
+        try:
+            seg = self._finish(w.id, w.dt, w.agent_ids, w.agent_types, w.length, w.width, w.stacked, w.valid,
+                               w.poly_types, w.counts, w.points, w.map_id)
+        except (_Reject, TypeError, ValueError, OverflowError, KeyError, AttributeError):
+            return None
+        self.accepted += 1
+        return seg
 
     def _attempt(self, fn: Callable[[Any], ValidatedSegment], value: Any) -> ValidatedSegment | None:
         try:

@@ -30,6 +30,7 @@ SERVICE_MAY_IMPORT = {
     "risk_labels.pair_kernels",  # the decoder's compiled pair loops (numba + numpy), warmed up at start
     "model.polyline_kernels",  # the feature builder's compiled map loops, warmed up at start too
     "model.future_kernels",  # the decoder's compiled predicted-track loops, the same
+    "risk_labels.jit",  # the numba set-up of those loops, which service.wire_read uses too
 }
 PRODUCTION = ("risk_labels", "model", "training", "service", "riskscreen")
 

@@ -257,3 +257,90 @@ def test_real_map_id_segments_go_fast_and_equal_the_reference(core):
         fast = real.validator.from_json(d)
         assert fast is not None and fast.polylines
         _assert_identical(fast, _reference(real, d))
+
+
+# --- Segment bytes read without message objects (service/wire_read.py) ---
+
+
+def test_wire_reader_field_numbers_are_the_protos():
+    from service import wire_read as W
+
+    def numbers(message, *names):
+        return tuple(message.DESCRIPTOR.fields_by_name[n].number for n in names)
+
+    assert numbers(pb2.Segment, "id", "dt", "agents", "map", "map_id") == (
+        W.SEG_ID, W.SEG_DT, W.SEG_AGENTS, W.SEG_MAP, W.SEG_MAP_ID)
+    assert numbers(pb2.Agent, "id", "type", "length", "width", "x", "y", "vx", "vy", "heading", "valid") == (
+        W.AGENT_ID, W.AGENT_TYPE, W.AGENT_LENGTH, W.AGENT_WIDTH, *W.AGENT_ARRAYS, W.AGENT_VALID)
+    assert numbers(pb2.Polyline, "type", "x", "y") == (W.POLY_TYPE, W.POLY_X, W.POLY_Y)
+    assert numbers(pb2.MapData, "polylines") == (W.MAP_POLYLINES,)
+    assert numbers(pb2.ScoreRequest, "segments") == (W.REQUEST_SEGMENTS,)
+
+
+@pytest.mark.parametrize("i", range(len(VALID)))
+def test_segment_bytes_read_directly_equal_the_message_path(core, i):
+    """Valid segments (flags, no dt, map_id, int values, real ones): read from the bytes, the
+    segment equals the one validated from the parsed message, bit for bit; also when the bytes
+    sit inside a larger buffer (a ScoreRequest's)."""
+    raw = dict_to_segment(pb2, VALID[i]).SerializeToString()
+    want = core.validator.from_proto(pb2.Segment.FromString(raw))
+    got = core.validator.from_wire(raw)
+    assert got is not None and want is not None
+    _assert_identical(got, want)
+    assert got.num_agents == want.num_agents
+    request = pb2.ScoreRequest(segments=[dict_to_segment(pb2, VALID[0]), pb2.Segment.FromString(raw)])
+    from service import wire_read
+
+    spans = wire_read.split_request(request.SerializeToString(), 4)
+    assert len(spans) == 2
+    _assert_identical(core.validator.from_wire(request.SerializeToString(), *spans[1]), want)
+
+
+def _edited(raw: bytes, fn) -> bytes:
+    m = pb2.Segment.FromString(raw)
+    fn(m)
+    return m.SerializeToString()
+
+
+def _key(number: int, wire: int) -> bytes:
+    return bytes([number << 3 | wire])
+
+
+def test_segment_bytes_not_in_plain_form_or_not_valid_go_through_protobuf(core):
+    """Whatever the reader does not take with certainty returns None (the caller then parses the
+    message, whose path answers or names the error): wire forms protobuf accepts but serializers
+    do not write, broken bytes, and invalid values."""
+    raw = dict_to_segment(pb2, VALID[0]).SerializeToString()
+    assert core.validator.from_wire(raw) is not None
+    agent = pb2.Agent(id="z", type="car", length=4.0, width=2.0, x=[1.0] * 10, y=[1.0] * 10, vx=[0.0] * 10,
+                      vy=[0.0] * 10, heading=[0.0] * 10).SerializeToString()
+    unpacked_x = agent.replace(_key(5, 2) + bytes([80]) + b"\x00\x00\x00\x00\x00\x00\xf0\x3f" * 10,
+                               b"".join(_key(5, 1) + b"\x00\x00\x00\x00\x00\x00\xf0\x3f" for _ in range(10)))
+    assert pb2.Agent.FromString(unpacked_x) == pb2.Agent.FromString(agent)  # the same message to protobuf
+    from service.wire import _varint
+
+    with_agent = _key(3, 2) + _varint(len(unpacked_x)) + unpacked_x
+    truncated = raw[:-3]
+    cases = {
+        "repeated doubles unpacked": raw + with_agent,
+        "an unknown field": raw + _key(15, 0) + b"\x01",
+        "the id twice (last wins)": raw + _key(1, 2) + b"\x01q",
+        "map and map_id both": _edited(raw, lambda m: None) + _key(5, 2) + b"\x04town",
+        "truncated bytes": truncated,
+        "not UTF-8": raw.replace(b"\x0a\x02v0", b"\x0a\x02\xff\xfe", 1),
+        "a valid flag varint of 2": _edited(raw, lambda m: m.agents[0].valid.extend([True] * 10)).replace(
+            b"\x52\x0a\x01", b"\x52\x0a\x02", 1),
+        "history lengths differ": _edited(raw, lambda m: m.agents[0].x.append(1.0)),
+        "a NaN position": _edited(raw, lambda m: m.agents[0].x.__setitem__(3, float("nan"))),
+        "no agents": _edited(raw, lambda m: m.ClearField("agents")),
+        "an unknown map_id": _edited(raw, lambda m: setattr(m, "map_id", "nowhere")),
+    }
+    assert raw.startswith(b"\x0a\x02v0")
+    for name, bad in cases.items():
+        assert core.validator.from_wire(bad) is None, name
+    from service import wire_read
+
+    assert wire_read.split_request(b"\x0a\x05abc", 4) is None  # a length past the end
+    assert wire_read.split_request(b"\x12\x00", 4) is None  # not field 1
+    five = pb2.ScoreRequest(segments=[pb2.Segment()] * 5).SerializeToString()
+    assert wire_read.split_request(five, 4) is None  # more than the server takes

@@ -299,7 +299,8 @@ def test_unexpected_errors_are_internal_without_internals_on_both_protocols(serv
         raise RuntimeError("/secret/path/model.onnx exploded")
 
     monkeypatch.setattr(server.core, "prepare_request", boom)  # HTTP's way in (fast and reference paths)
-    monkeypatch.setattr(server.core, "prepare_message", boom)  # gRPC's
+    monkeypatch.setattr(server.core, "prepare_wire", boom)  # gRPC's (straight from the bytes,
+    monkeypatch.setattr(server.core, "prepare_message", boom)  # and through protobuf messages)
     r = httpx.post(server.http_url + "/score", json=make_segment("x"), headers={"x-request-id": "rid-500"})
     assert r.status_code == 500 and r.headers["x-request-id"] == "rid-500"
     assert r.json()["code"] == "INTERNAL" and "rid-500" in r.json()["error"]
