@@ -4,11 +4,13 @@
     python bench/profile_service.py --model model/bundled/riskscreen-small.onnx --html out.html
 
 Runs, in this process and one thread, what a server does per request: HTTP (orjson body ->
-validation -> features -> onnxruntime -> decoding -> result JSON -> orjson) and gRPC (parse the
-serialized request -> validation -> ... -> Result bytes, as service.wire writes them), batch
-size 1, under pyinstrument (`pip install pyinstrument`, in the `dev` extra), and prints the profile plus the
-mean CPU milliseconds per segment of each stage (process CPU time, so less disturbed by other
-load than wall time; taken in a second, unprofiled pass).
+validation -> features -> onnxruntime -> decoding -> result JSON -> orjson) and gRPC (request
+bytes -> validation, read as service.wire_read reads them -> ... -> Result bytes, written as
+service.wire writes them), batch size 1, under pyinstrument (`pip install pyinstrument`, in the
+`dev` extra), and prints the profile plus the mean CPU milliseconds per segment of each stage
+(process CPU time, so less disturbed by other load than wall time; taken in a second, unprofiled
+pass; onnxruntime's threads wind down after each model call, so the stage after the model is
+charged a little of their time).
 """
 
 from __future__ import annotations
@@ -78,8 +80,8 @@ def main() -> None:
         return timed("http: orjson.dumps", dump_json, out[0])
 
     def grpc_one(raw: bytes) -> bytes:
-        req = timed("grpc: ParseFromString", pb2.ScoreRequest.FromString, raw)
-        prepared = timed("grpc: validate + convert", lambda: [scorer._prepare(m, 0) for m in req.segments])
+        prepared = timed("grpc: validate + convert (from the bytes)", scorer._prepare_request_bytes, raw)
+        assert prepared is not None  # real segments never need protobuf's message path
         results = timed(MODEL_STAGE, runtime.score, [p[0] for p in prepared], core.top_k)
         parts = timed("grpc: result bytes (service.wire)", lambda: [
             wire.result_bytes(ScoredSegment(r, 0.0, 0.0), runtime.version) for r in results])
@@ -135,7 +137,10 @@ def compare_validation(core, payloads: list, requests: list) -> None:
             core.to_segment(core.parse(segment_to_dict(m))[0]) for m in messages
         ],
         "protobuf, fast (service/validate.py)": lambda: [core.prepare_message(m) for m in messages],
+        "protobuf bytes, read directly (wire_read.py)": lambda: [core.prepare_wire(b) for b in raw],
     }
+    raw = [m.SerializeToString() for m in messages]
+    assert all(core.prepare_wire(b) is not None for b in raw)  # none fell back to the message path
     print("validation, ms per segment (best of 5 x 3 passes):")
     for name, fn in variants.items():
         best = min(timeit.repeat(fn, number=3, repeat=5)) / (3 * len(payloads))
