@@ -43,6 +43,7 @@ import argparse
 import asyncio
 import gc
 import json
+import math
 import os
 import re
 import shutil
@@ -523,6 +524,8 @@ _WRK_UNITS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "m": 60.0}
 
 
 def _wrk_seconds(text: str) -> float:
+    if text == "nan":
+        return math.nan
     number = text.rstrip("usm")
     return float(number) * _WRK_UNITS[text[len(number):]]
 
@@ -530,11 +533,13 @@ def _wrk_seconds(text: str) -> float:
 def _parse_wrk(out: str) -> tuple[int, float, float, float, int]:
     """wrk --latency's report -> (requests, seconds, p50 s, p99 s, errors)."""
     done, wall = re.search(r"(\d+) requests in ([\d.]+\w+),", out).groups()
-    pct = dict(re.findall(r"^\s+(50|99)%\s+(\S+)$", out, re.M))
+    pct = dict(re.findall(r"^\s+(50|99)(?:\.0+)?%\s+(\S+)\s*$", out, re.M))
     errors = sum(int(n) for n in re.findall(r"(?:connect|read|write|timeout) (\d+)", out))
     bad = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
-    return (int(done), _wrk_seconds(wall), _wrk_seconds(pct["50"]), _wrk_seconds(pct["99"]),
-            errors + (int(bad.group(1)) if bad else 0))
+    if not {"50", "99"} <= pct.keys():  # seen once: report the run instead of losing the table
+        print(f"  wrk printed no latency percentiles; its output:\n{out}", file=sys.stderr, flush=True)
+    return (int(done), _wrk_seconds(wall), _wrk_seconds(pct.get("50", "nan")),
+            _wrk_seconds(pct.get("99", "nan")), errors + (int(bad.group(1)) if bad else 0))
 
 
 def _parse_h2load(out: str, log: Path) -> tuple[int, float, float, float, int]:
