@@ -294,6 +294,17 @@ def _doubles(raw: bytes, rows: np.ndarray, column: int) -> np.ndarray:
 
 
 def warm_up() -> None:
-    """Compile (or load from the disk cache) the scans now, so that no request pays for it."""
-    split_request(b"", 1)
-    read_segment(b"\x1a\x0a\x2a\x08" + b"\x00" * 8, 0, 12, 1, 1, 0.1)
+    """Compile (or load from the disk cache) every loop now, so that no request pays for it: a
+    request of one whole segment (agent fields, valid flags, a polyline) runs through them all."""
+    from service import grpc_stubs
+
+    pb2, _ = grpc_stubs.load()
+    one = [0.0, 1.0]
+    agent = pb2.Agent(id="a", type="car", length=4.0, width=2.0, x=one, y=one, vx=one, vy=one, heading=one,
+                      valid=[True, True])
+    polyline = pb2.Polyline(type="other", x=one, y=one)
+    seg = pb2.Segment(id="s", agents=[agent], map=pb2.MapData(polylines=[polyline]))
+    raw = pb2.ScoreRequest(segments=[seg]).SerializeToString()
+    (start, length), = split_request(raw, 1)
+    if read_segment(raw, start, length, 1, 1, 0.1) is None:
+        raise RuntimeError("wire_read.warm_up: the reader refused a plain segment")

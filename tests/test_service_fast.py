@@ -275,6 +275,7 @@ def test_wire_reader_field_numbers_are_the_protos():
     assert numbers(pb2.Polyline, "type", "x", "y") == (W.POLY_TYPE, W.POLY_X, W.POLY_Y)
     assert numbers(pb2.MapData, "polylines") == (W.MAP_POLYLINES,)
     assert numbers(pb2.ScoreRequest, "segments") == (W.REQUEST_SEGMENTS,)
+    W.warm_up()  # reads a whole plain segment (it raises if the reader refused one)
 
 
 @pytest.mark.parametrize("i", range(len(VALID)))
