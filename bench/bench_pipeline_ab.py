@@ -49,7 +49,8 @@ def worker(args: argparse.Namespace) -> None:
     segments = real_segments(Path(args.recording), args.segments)
     if args.one_segment:
         segments = [bench_service.median_segment(segments)] * len(segments)
-    ref = bench_service.Reference(Path(args.model), segments, bench_service.server_buckets(64))
+    ref = bench_service.Reference(Path(args.model), segments, bench_service.server_buckets(64),
+                                  intra_op_threads=args.threads)
     rt, core = ref.rt, ref.core
     out: dict[str, dict[str, float]] = {}
     for batch in (int(b) for b in args.batches.split(",")):
@@ -84,7 +85,8 @@ def _run_tree(tree: Path, args: argparse.Namespace) -> dict:
     env = dict(os.environ, PYTHONPATH=f"{tree}{os.pathsep}{HERE}")
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--model", args.model,
            "--recording", args.recording, "--segments", str(args.segments), "--batches", args.batches,
-           "--passes", str(args.passes)] + (["--one-segment"] if args.one_segment else [])
+           "--passes", str(args.passes), "--threads", str(args.threads)] + (
+               ["--one-segment"] if args.one_segment else [])
     done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise SystemExit(f"{tree}: worker failed\n{done.stderr[-3000:]}")
@@ -102,6 +104,9 @@ def main() -> None:
     ap.add_argument("--batches", default="1,2,8,32", help="batch sizes (segments per model call)")
     ap.add_argument("--passes", type=int, default=3, help="passes over the batches per measurement")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=-1,
+                    help="onnxruntime intra-op threads in both trees (default: what a one-worker server "
+                         "of this checkout uses, service.config.default_intra_op_threads)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     sys.path.insert(0, str(HERE))
@@ -111,11 +116,16 @@ def main() -> None:
     if args.worker:
         return worker(args)
     args.model = str(Path(args.model).resolve() if args.model else bench_service.pick_tiny())
+    if args.threads < 0:  # this checkout's rule, passed down so that both trees run the same
+        from service.config import default_intra_op_threads
+
+        args.threads = default_intra_op_threads(1)
     trees = {"this checkout": REPO}
     if args.reference_src is not None:
         trees = {"reference": args.reference_src.resolve(), **trees}
     print(f"model {Path(args.model).name}, {args.segments} real segments of {Path(args.recording).name}"
-          f"{' (the median one)' if args.one_segment else ''}, {args.repeats} repeats; start "
+          f"{' (the median one)' if args.one_segment else ''}, onnxruntime threads {args.threads}, "
+          f"{args.repeats} repeats; start "
           f"{time.strftime('%H:%M:%S')}", flush=True)
     runs: dict[str, list[dict]] = {name: [] for name in trees}
     for r in range(args.repeats):

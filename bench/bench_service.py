@@ -562,8 +562,10 @@ class Reference:
     what the server's model thread runs)."""
 
     def __init__(self, model: Path, segments: list[dict], buckets: dict,
-                 maps_dir: Path | None = None) -> None:
-        from service.config import default_intra_op_threads, load_service_config
+                 maps_dir: Path | None = None, intra_op_threads: int = 0) -> None:
+        """`intra_op_threads`: onnxruntime's threads, as the measured server sets them
+        (`service.config.default_intra_op_threads`; 0 = onnxruntime's default)."""
+        from service.config import load_service_config
         from service.core import ScoringCore, load_maps
         from service.metrics import Metrics
         from service.runtime import ModelRuntime, pick_bucket
@@ -571,7 +573,7 @@ class Reference:
         self.rt = ModelRuntime(
             model,
             providers=("CPUExecutionProvider",),
-            intra_op_threads=default_intra_op_threads(1),  # as a one-worker server sets them
+            intra_op_threads=intra_op_threads,
             max_batch_segments=buckets["max_batch"],
             batch_buckets=buckets["batch"],
             agent_buckets=buckets["agents"],
@@ -704,7 +706,9 @@ def main() -> None:
         settings["off"] += ["--maps", str(maps_dir)]
     if "batching-off" in skip:
         del settings["off"]
-    reference = Reference(model, segments, buckets, maps_dir)
+    from service.config import default_intra_op_threads
+
+    reference = Reference(model, segments, buckets, maps_dir, default_intra_op_threads(1))  # as the server
     rows: list[dict] = []
     half: list[dict] = []
     workers: list[dict] = []
