@@ -152,7 +152,8 @@ def _trajectory_record(f: int) -> tuple[np.dtype, np.ndarray]:
 
 _TRAJ_KEY, _RISK_KEY = _len_key(_AGENT["trajectories"]), _len_key(_AGENT["risk"])
 _P_KEY, _X_KEY, _Y_KEY = _key(_TRAJ["probability"], 1), _len_key(_TRAJ["x"]), _len_key(_TRAJ["y"])
-assert all(len(key) == 1 for key in (_P_KEY, _X_KEY, _Y_KEY))  # one-byte keys: field numbers < 16
+if any(len(key) != 1 for key in (_P_KEY, _X_KEY, _Y_KEY)):  # the record layout has one byte for each
+    raise RuntimeError("service.wire: Trajectory field numbers must stay below 16")
 
 
 def result_bytes(scored: ScoredSegment, model_version: str) -> bytes:
