@@ -15,9 +15,13 @@ path for messages, so that accepted input, answers and error messages are the sa
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 from risk_labels.jit import compiled
+
+_DOUBLE = struct.Struct("<d")  # a double field's value on the wire
 
 # Segment fields (riskscreen/v1/scoring.proto); tests check them against the generated descriptors
 SEG_ID, SEG_DT, SEG_AGENTS, SEG_MAP, SEG_MAP_ID = 1, 2, 3, 4, 5
@@ -56,98 +60,98 @@ def _varint(buf, pos, end):
 
 
 @compiled
+def _next_field(buf, pos, end):
+    """(field number, wire type, value start, value length) of the field at pos: fixed64 and
+    length-delimited values only (all this reader takes); number -1 when the bytes are cut short
+    or the wire type is another."""
+    key, pos = _varint(buf, pos, end)
+    if pos < 0:
+        return -1, -1, -1, -1
+    number, wire = key >> 3, key & 7
+    if wire == 1 and pos + 8 <= end:
+        return number, wire, pos, 8
+    if wire == 2:
+        length, pos = _varint(buf, pos, end)
+        if pos >= 0 and length <= end - pos:
+            return number, wire, pos, length
+    return -1, -1, -1, -1
+
+
+@compiled
+def _record(table, row, columns, kinds, number, wire, start, length):
+    """Put a field's span into table[row, 2 c : 2 c + 2], c = columns[number]; False for a field
+    not read here, of another wire type, or seen before (last-one-wins or merging: protobuf's)."""
+    if number <= 0 or number >= len(columns) or columns[number] < 0 or kinds[number] != wire:
+        return False
+    c = 2 * columns[number]
+    if table[row, c] >= 0:
+        return False
+    table[row, c], table[row, c + 1] = start, length
+    return True
+
+
+@compiled
 def _fields(buf, start, end, table, row, columns, kinds):
-    """Record where each field of one message lies: table[row, 2 c] = start, [2 c + 1] = length for
-    the field whose entry in `columns` (by field number) is c. `kinds[number]` is the wire type
-    the field must have (0 varint, 1 fixed64, 2 length-delimited). False for anything not read."""
+    """Record where each field of one message lies (`_record`, one row of `table`); False for
+    anything not read here."""
     pos = start
     while pos < end:
-        key, pos = _varint(buf, pos, end)
-        if pos < 0:
+        number, wire, s, length = _next_field(buf, pos, end)
+        if number < 0 or not _record(table, row, columns, kinds, number, wire, s, length):
             return False
-        number, wire = key >> 3, key & 7
-        if number <= 0 or number >= len(columns) or columns[number] < 0 or kinds[number] != wire:
-            return False
-        c = columns[number]
-        if table[row, 2 * c] >= 0:
-            return False  # a field seen twice (last-one-wins or merging): protobuf's business
-        if wire == 1:
-            if pos + 8 > end:
-                return False
-            table[row, 2 * c], table[row, 2 * c + 1] = pos, 8
-            pos += 8
-        else:
-            length, pos = _varint(buf, pos, end)
-            if pos < 0 or length > end - pos:
-                return False
-            table[row, 2 * c], table[row, 2 * c + 1] = pos, length
-            pos += length
+        pos = s + length
     return pos == end
 
 
 @compiled
-def _scan(buf, start, end, seg, agents, polys, seg_cols, seg_kinds, agent_cols, agent_kinds, map_cols,
-          map_kinds, poly_cols, poly_kinds):
-    """One Segment message: its own fields into seg, every agent's into agents, every polyline's
-    into polys (rows in order). False when the message is not in the form read here."""
-    seg[:] = -1
-    seg[S_AGENTS], seg[S_POLYS] = 0, 0
+def _messages(buf, start, end, number, table, columns, kinds):
+    """The repeated message field `number` filling consecutive rows of `table` (its own fields
+    by `_fields`); the rows written, or -1 for anything else in the bytes or more rows than fit."""
+    pos, n = start, 0
+    while pos < end:
+        got, wire, s, length = _next_field(buf, pos, end)
+        if got != number or wire != 2 or n >= table.shape[0]:
+            return -1
+        table[n, :] = -1
+        if not _fields(buf, s, s + length, table, n, columns, kinds):
+            return -1
+        n += 1
+        pos = s + length
+    return n
+
+
+@compiled
+def _scan(buf, start, end, seg, agents, polys, seg_cols, seg_kinds, agent_cols, agent_kinds, poly_cols,
+          poly_kinds):
+    """One Segment message: its own fields into seg (one row), every agent's into agents, every
+    polyline's into polys (rows in order). False when the message is not in the form read here
+    (more agents or polylines than the tables hold included: the reference path says so)."""
+    seg[0, :] = -1
+    seg[0, S_AGENTS], seg[0, S_POLYS] = 0, 0
     pos = start
     while pos < end:
-        key, pos = _varint(buf, pos, end)
-        if pos < 0:
+        number, wire, s, length = _next_field(buf, pos, end)
+        if number < 0:
             return False
-        number, wire = key >> 3, key & 7
         if number == SEG_AGENTS:  # the one repeated field: agents, each its own message
-            if wire != 2:
+            n = seg[0, S_AGENTS]
+            if wire != 2 or n >= agents.shape[0]:
                 return False
-            length, pos = _varint(buf, pos, end)
-            if pos < 0 or length > end - pos:
-                return False
-            n = seg[S_AGENTS]
-            if n >= agents.shape[0]:
-                return False  # more agents than the server takes: the reference path says so
             agents[n, :] = -1
-            if not _fields(buf, pos, pos + length, agents, n, agent_cols, agent_kinds):
+            if not _fields(buf, s, s + length, agents, n, agent_cols, agent_kinds):
                 return False
-            seg[S_AGENTS] = n + 1
-            pos += length
-            continue
-        if number <= 0 or number >= len(seg_cols) or seg_cols[number] < 0 or seg_kinds[number] != wire:
+            seg[0, S_AGENTS] = n + 1
+        elif not _record(seg, 0, seg_cols, seg_kinds, number, wire, s, length):
             return False
-        c = 2 * seg_cols[number]
-        if seg[c] >= 0:
-            return False
-        if wire == 1:
-            if pos + 8 > end:
-                return False
-            seg[c], seg[c + 1] = pos, 8
-            pos += 8
-            continue
-        length, pos = _varint(buf, pos, end)
-        if pos < 0 or length > end - pos:
-            return False
-        seg[c], seg[c + 1] = pos, length
-        pos += length
-    if pos != end or (seg[S_MAP] >= 0 and seg[S_MAP_ID] >= 0):
+        pos = s + length
+    if pos != end or (seg[0, S_MAP] >= 0 and seg[0, S_MAP_ID] >= 0):
         return False
-    if seg[S_MAP] >= 0:  # MapData: repeated Polyline messages
-        pos, stop = seg[S_MAP], seg[S_MAP] + seg[S_MAP + 1]
-        while pos < stop:
-            key, pos = _varint(buf, pos, stop)
-            if pos < 0 or key != (MAP_POLYLINES << 3 | 2):
-                return False
-            length, pos = _varint(buf, pos, stop)
-            if pos < 0 or length > stop - pos:
-                return False
-            k = seg[S_POLYS]
-            if k >= polys.shape[0]:
-                return False
-            polys[k, :] = -1
-            if not _fields(buf, pos, pos + length, polys, k, poly_cols, poly_kinds):
-                return False
-            seg[S_POLYS] = k + 1
-            pos += length
+    if seg[0, S_MAP] >= 0:  # MapData: repeated Polyline messages
+        k = _messages(buf, seg[0, S_MAP], seg[0, S_MAP] + seg[0, S_MAP + 1], MAP_POLYLINES, polys,
+                      poly_cols, poly_kinds)
+        if k < 0:
+            return False
+        seg[0, S_POLYS] = k
     return True
 
 
@@ -191,15 +195,12 @@ def _split(buf, out):
     """ScoreRequest bytes -> the (start, length) of each Segment in out; the count, or -1."""
     pos, end, n = 0, len(buf), 0
     while pos < end:
-        key, pos = _varint(buf, pos, end)
-        if pos < 0 or key != (REQUEST_SEGMENTS << 3 | 2):
+        number, wire, s, length = _next_field(buf, pos, end)
+        if number != REQUEST_SEGMENTS or wire != 2 or n >= out.shape[0]:
             return -1
-        length, pos = _varint(buf, pos, end)
-        if pos < 0 or length > end - pos or n >= out.shape[0]:
-            return -1
-        out[n, 0], out[n, 1] = pos, length
+        out[n, 0], out[n, 1] = s, length
         n += 1
-        pos += length
+        pos = s + length
     return n
 
 
@@ -216,7 +217,6 @@ _SEG = _table({SEG_ID: (S_ID // 2, 2), SEG_DT: (S_DT // 2, 1), SEG_MAP: (S_MAP /
 _AGENT = _table({AGENT_ID: (A_ID // 2, 2), AGENT_TYPE: (A_TYPE // 2, 2), AGENT_LENGTH: (A_LENGTH // 2, 1),
                  AGENT_WIDTH: (A_WIDTH // 2, 1), AGENT_VALID: (A_VALID // 2, 2),
                  **{f: (A_ARRAYS // 2 + i, 2) for i, f in enumerate(AGENT_ARRAYS)}}, 11)
-_MAP = _table({MAP_POLYLINES: (0, 2)}, 2)
 _POLY = _table({POLY_TYPE: (P_TYPE // 2, 2), POLY_X: (P_X // 2, 2), POLY_Y: (P_Y // 2, 2)}, 4)
 
 
@@ -239,12 +239,12 @@ def read_segment(raw: bytes, start: int, length: int, max_agents: int, max_polyl
                  default_dt: float) -> WireSegment | None:
     """One Segment message in raw[start:start + length], or None (see the module docstring)."""
     buf = np.frombuffer(raw, np.uint8)
-    seg = np.empty(SEG_COLUMNS, np.int64)
+    seg = np.empty((1, SEG_COLUMNS), np.int64)
     agents = np.empty((max_agents, AGENT_COLUMNS), np.int64)
     polys = np.empty((max_polylines, POLY_COLUMNS), np.int64)
-    if not _scan(buf, start, start + length, seg, agents, polys, *_SEG, *_AGENT, *_MAP, *_POLY):
+    if not _scan(buf, start, start + length, seg, agents, polys, *_SEG, *_AGENT, *_POLY):
         return None
-    n, k = int(seg[S_AGENTS]), int(seg[S_POLYS])
+    n, k = int(seg[0, S_AGENTS]), int(seg[0, S_POLYS])
     agents, polys = agents[:n], polys[:k]
     if n == 0:
         return None
@@ -265,13 +265,13 @@ def read_segment(raw: bytes, start: int, length: int, max_agents: int, max_polyl
         return None
     out = WireSegment()
     try:
-        out.id = _texts(raw, seg[None, :], S_ID)[0]
-        out.map_id = _texts(raw, seg[None, :], S_MAP_ID)[0] if seg[S_MAP_ID] >= 0 else None
+        out.id = _texts(raw, seg, S_ID)[0]
+        out.map_id = _texts(raw, seg, S_MAP_ID)[0] if seg[0, S_MAP_ID] >= 0 else None
         out.agent_ids, out.agent_types = _texts(raw, agents, A_ID), _texts(raw, agents, A_TYPE)
         out.poly_types = _texts(raw, polys, P_TYPE)
     except UnicodeDecodeError:
         return None
-    out.dt = float(np.frombuffer(raw, "<f8", 1, int(seg[S_DT]))[0]) if seg[S_DT] >= 0 else default_dt
+    out.dt = _DOUBLE.unpack_from(raw, int(seg[0, S_DT]))[0] if seg[0, S_DT] >= 0 else default_dt
     out.length, out.width = _doubles(raw, agents, A_LENGTH), _doubles(raw, agents, A_WIDTH)
     out.stacked, out.counts, out.points = stacked, counts.tolist(), points
     out.valid = valid if has_valid.any() else None
@@ -286,11 +286,7 @@ def _texts(raw: bytes, rows: np.ndarray, column: int) -> list[str]:
 
 def _doubles(raw: bytes, rows: np.ndarray, column: int) -> np.ndarray:
     """One double field of every row (0.0 where absent, proto3's default)."""
-    out = np.zeros(len(rows))
-    for i, start in enumerate(rows[:, column].tolist()):
-        if start >= 0:
-            out[i] = np.frombuffer(raw, "<f8", 1, start)[0]
-    return out
+    return np.array([_DOUBLE.unpack_from(raw, s)[0] if s >= 0 else 0.0 for s in rows[:, column].tolist()])
 
 
 def warm_up() -> None:
