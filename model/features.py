@@ -21,7 +21,6 @@ import numpy as np
 
 from model import polyline_kernels
 from model.polylines import (
-    CLIP_MARGIN_M,
     clip_to_disk,
     drop_repeated_points,
     interval_points_flat,
@@ -635,8 +634,7 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
     n_seg = len(polylines_of)
     seg_of_input = np.repeat(np.arange(n_seg), [len(p) for p in polylines_of])
     pts, off, types = _concat_validated([pl for polys in polylines_of for pl in polys])
-    pts, off, parent = polyline_kernels.clip_to_disks(pts, off, origins[seg_of_input], cfg.map_radius_m,
-                                                      cfg.map_radius_m + CLIP_MARGIN_M)
+    pts, off, parent = polyline_kernels.clip_to_disks(pts, off, origins[seg_of_input], cfg.map_radius_m)
     seg_of = seg_of_input[parent]  # segment of every clipped piece (non-decreasing)
     arc = polyline_kernels.segment_arc(pts, off, seg_of)
     totals = polyline_lengths(pts, off, arc)

@@ -6,7 +6,7 @@ segments the numpy form (finite differences, headings carried forward, history a
 stacked per mode) was some thirty array operations, mostly fixed cost. The loops do the same
 arithmetic in the same order (IEEE double, no fast-math) and leave the arctangent to numpy, so
 the tracks equal the numpy form's bit for bit (`tests/test_future_ssm.py` checks them against
-`future_ssm.predicted_states` + stacking).
+`predicted_states` + stacking, kept in tests/fast_path_reference.py).
 """
 
 from __future__ import annotations
@@ -61,7 +61,8 @@ def expand_tracks(hist: dict[str, np.ndarray], hvalid: np.ndarray, xy: np.ndarra
                   min_speed: float) -> dict[str, np.ndarray]:
     """History (G, H) states `hist` {x, y, vx, vy, heading} + `hvalid`, and predicted positions
     `xy` (G, K, F, 2) -> (G K, H + F) x, y, vx, vy, psi, valid, agent-major rows (agent g in mode
-    k is row g K + k): `future_ssm.predicted_states` on the future part, the history repeated."""
+    k is row g K + k): finite differences and carried headings on the future part, the history
+    repeated."""
     xy = np.ascontiguousarray(xy, dtype=np.float64)
     if xy.ndim != 4 or xy.shape[3] != 2:
         raise ValueError(f"predicted positions must be (G, K, F, 2), got {xy.shape}")

@@ -60,22 +60,6 @@ class FutureSSM:
         return int(sel[np.lexsort((-self.pair_inv_ttc[sel], -self.pair_conflict[sel]))[0]])
 
 
-def predicted_states(xy: np.ndarray, last_xy: np.ndarray, last_psi: np.ndarray, dt: float):
-    """(vx, vy, psi) (n, K, F) of predicted positions xy (n, K, F, 2) after the last observed state."""
-    prev = np.concatenate([np.broadcast_to(last_xy[:, None, None, :], xy[:, :, :1].shape), xy[:, :, :-1]], 2)
-    v = (xy - prev) / dt
-    speed = np.hypot(v[..., 0], v[..., 1])
-    moving = speed >= MIN_HEADING_SPEED
-    psi = np.where(moving, np.arctan2(v[..., 1], v[..., 0]), np.nan)
-    # carry the last moving heading forward (the observed heading before the first one)
-    f = psi.shape[-1]
-    idx = np.where(moving, np.arange(f), -1)
-    idx = np.maximum.accumulate(idx, axis=-1)
-    start = np.broadcast_to(last_psi[:, None, None], psi.shape[:-1] + (1,))
-    filled = np.take_along_axis(np.concatenate([start, np.nan_to_num(psi)], -1), idx + 1, axis=-1)
-    return v[..., 0], v[..., 1], filled
-
-
 def future_ssm(segment, future_xy: np.ndarray, probs: np.ndarray, real: np.ndarray, dt: float,
                cfg: ConflictConfig | None = None) -> FutureSSM:
     """The measures of one segment from its K predicted futures (see the module docstring).
@@ -122,7 +106,7 @@ def _batch_tracks(segments, futures, agents_of, dt: float) -> WindowTracks:
                          for fut, ag in zip(futures, agents_of, strict=True)])  # (G, K, F, 2)
     k_modes = xy.shape[1]
     rows = xy.shape[0] * k_modes
-    t = expand_tracks(hist, hvalid, xy, dt, MIN_HEADING_SPEED)  # `predicted_states`, compiled
+    t = expand_tracks(hist, hvalid, xy, dt, MIN_HEADING_SPEED)  # compiled (oracle: fast_path_reference)
     return WindowTracks(
         agent_ids=[""] * rows, agent_types=[""] * rows,
         length=np.repeat(size["length"], k_modes), width=np.repeat(size["width"], k_modes),

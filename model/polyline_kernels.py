@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from model.polylines import CLIP_MARGIN_M
 from risk_labels.jit import compiled
 
 
@@ -81,23 +82,25 @@ def _clip_loop(points, offsets, centres, radius, reach, out, out_off, parent):
     return n_pts, n_pieces
 
 
-def clip_to_disks(points: np.ndarray, offsets: np.ndarray, centres: np.ndarray, radius: float,
-                  reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def clip_to_disks(points: np.ndarray, offsets: np.ndarray, centres: np.ndarray,
+                  radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`polylines.clip_to_disk(*polylines.drop_repeated_points(points, offsets), centres, radius)`:
-    (points, offsets, parent polyline of each piece), with `centres` one (2,) per polyline (Q, 2)
-    and `reach` the bounding-box cull's distance (radius + its margin)."""
+    (points, offsets, parent polyline of each piece), with `centres` one (2,) per polyline (Q, 2);
+    the same bounding-box cull (radius + CLIP_MARGIN_M)."""
     points, offsets = _f64_points(points), _i64_offsets(offsets, len(points))
     centres = np.ascontiguousarray(np.broadcast_to(centres, (len(offsets) - 1, 2)), dtype=np.float64)
     out = np.empty((2 * len(points), 2))
     out_off = np.zeros(len(points) + 1, dtype=np.int64)
     parent = np.empty(len(points), dtype=np.int64)
-    n_pts, n_pieces = _clip_loop(points, offsets, centres, float(radius), float(reach), out, out_off, parent)
+    n_pts, n_pieces = _clip_loop(points, offsets, centres, float(radius), float(radius) + CLIP_MARGIN_M, out,
+                                  out_off, parent)
     return out[:n_pts].copy(), out_off[: n_pieces + 1].copy(), parent[:n_pieces].copy()
 
 
 @compiled
 def _segment_arc_loop(points, offsets, seg_of, out):
-    """Arc length from each polyline's start, as `features._segment_arc`: one running sum over
+    """Arc length from each polyline's start, as the numpy form it replaced
+    (`tests/fast_path_reference.segment_arc_reference`): one running sum over
     all points of a segment's polylines (restarted per segment), minus its value at the start of
     the point's polyline."""
     total = 0.0
@@ -116,7 +119,7 @@ def _segment_arc_loop(points, offsets, seg_of, out):
 
 
 def segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray) -> np.ndarray:
-    """`features._segment_arc`: (Z,) arc length of every point within its polyline, summed per
+    """(Z,) arc length of every point within its polyline, summed per
     segment (`seg_of`: each polyline's segment, non-decreasing) as the per-segment form sums."""
     points, offsets = _f64_points(points), _i64_offsets(offsets, len(points))
     seg_of = np.ascontiguousarray(seg_of, dtype=np.int64)
@@ -270,7 +273,7 @@ def _i64_offsets(offsets: np.ndarray, z: int) -> np.ndarray:
 def warm_up() -> None:
     """Compile (or load from the disk cache) the loops now, so that no request pays for it."""
     pts, off = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [30.0, 5.0]]), np.array([0, 4])
-    cp, co, _ = clip_to_disks(pts, off, np.zeros((1, 2)), 20.0, 21.0)
+    cp, co, _ = clip_to_disks(pts, off, np.zeros((1, 2)), 20.0)
     segment_arc(cp, co, np.zeros(len(co) - 1, dtype=np.int64))
     interval_points(cp, co, np.array([0]), np.array([1.0]), np.array([5.0]))
     nearest_gaps(np.zeros((1, 2, 2)), np.ones((1, 2)))

@@ -30,11 +30,28 @@ from model.features import (
     to_local,
     wrap_angle,
 )
-from model.future_ssm import FUTURE_CONFLICTS, MIN_TTC_S, FutureSSM, _empty, predicted_states
+from model.future_ssm import FUTURE_CONFLICTS, MIN_HEADING_SPEED, MIN_TTC_S, FutureSSM, _empty
 from model.polylines import drop_repeated_points, local_arc_length, polyline_lengths, pose_at_middle
 from risk_labels.conflict_rule import ConflictConfig, WindowTracks, parallel_sideswipe
 from risk_labels.geometry import box_overlap, ttc_boxes
 from risk_labels.types import normalise_agent_type
+
+
+def predicted_states(xy: np.ndarray, last_xy: np.ndarray, last_psi: np.ndarray, dt: float):
+    """(vx, vy, psi) (n, K, F) of predicted positions xy (n, K, F, 2) after the last observed state:
+    the numpy form that `model.future_kernels.expand_tracks` replaced."""
+    prev = np.concatenate([np.broadcast_to(last_xy[:, None, None, :], xy[:, :, :1].shape), xy[:, :, :-1]], 2)
+    v = (xy - prev) / dt
+    speed = np.hypot(v[..., 0], v[..., 1])
+    moving = speed >= MIN_HEADING_SPEED
+    psi = np.where(moving, np.arctan2(v[..., 1], v[..., 0]), np.nan)
+    # carry the last moving heading forward (the observed heading before the first one)
+    f = psi.shape[-1]
+    idx = np.where(moving, np.arange(f), -1)
+    idx = np.maximum.accumulate(idx, axis=-1)
+    start = np.broadcast_to(last_psi[:, None, None], psi.shape[:-1] + (1,))
+    filled = np.take_along_axis(np.concatenate([start, np.nan_to_num(psi)], -1), idx + 1, axis=-1)
+    return v[..., 0], v[..., 1], filled
 
 
 def expanded_tracks(segment, future_xy: np.ndarray, agents: np.ndarray, dt: float) -> WindowTracks:

@@ -803,7 +803,7 @@ def _assert_kernels_equal_numpy(pts, off, centres, radius, seg_of=None):
 
     from model import polyline_kernels as K
 
-    got = K.clip_to_disks(pts, off, centres, radius, radius + P.CLIP_MARGIN_M)
+    got = K.clip_to_disks(pts, off, centres, radius)
     ref = P.clip_to_disk(*P.drop_repeated_points(pts, off), centres, radius)
     for g, r in zip(got, ref, strict=True):
         assert g.dtype == r.dtype and np.array_equal(g, r)
@@ -859,13 +859,13 @@ def test_compiled_map_loops_refuse_arrays_they_would_read_past():
 
     pts = np.zeros((4, 2))
     with pytest.raises(ValueError, match="offsets"):
-        K.clip_to_disks(pts, np.array([0, 5]), np.zeros((1, 2)), 10.0, 11.0)
+        K.clip_to_disks(pts, np.array([0, 5]), np.zeros((1, 2)), 10.0)
     with pytest.raises(ValueError, match="offsets"):
         K.segment_arc(pts, np.array([0, 3, 2, 4]), np.zeros(3, dtype=np.int64))
     with pytest.raises(ValueError, match="segment indices"):
         K.segment_arc(pts, np.array([0, 4]), np.zeros(2, dtype=np.int64))
     with pytest.raises(ValueError, match=r"\(Z, 2\)"):
-        K.clip_to_disks(np.zeros((4, 3)), np.array([0, 4]), np.zeros((1, 2)), 10.0, 11.0)
+        K.clip_to_disks(np.zeros((4, 3)), np.array([0, 4]), np.zeros((1, 2)), 10.0)
     with pytest.raises(IndexError):
         K.interval_points(pts, np.array([0, 4]), np.array([1]), np.array([0.0]), np.array([1.0]))
     with pytest.raises(IndexError):

@@ -269,7 +269,9 @@ def test_future_ssm_batch_equals_the_reference_on_real_windows(data_root):
 def _numpy_expanded(hist, hvalid, xy, dt):
     """`predicted_states` + the history repeated per mode, agent-major rows: the numpy form that
     `model.future_kernels.expand_tracks` replaced in `_batch_tracks`."""
-    from model.future_ssm import MIN_HEADING_SPEED, predicted_states
+    from fast_path_reference import predicted_states
+
+    from model.future_ssm import MIN_HEADING_SPEED
 
     assert MIN_HEADING_SPEED == 0.5
     g, k, f = xy.shape[:3]
