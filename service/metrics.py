@@ -179,13 +179,17 @@ class GcPauseTimer:
 
     def __init__(self, histogram: Histogram) -> None:
         self.histogram = histogram
+        self._by_generation: dict[int, object] = {}  # each generation's child, looked up once
         self._started = 0.0
 
     def __call__(self, phase: str, info: dict) -> None:
         if phase == "start":
             self._started = time.perf_counter()
         else:
-            self.histogram.labels(str(info["generation"])).observe(time.perf_counter() - self._started)
+            g = info["generation"]
+            if g not in self._by_generation:
+                self._by_generation[g] = self.histogram.labels(str(g))
+            self._by_generation[g].observe(time.perf_counter() - self._started)
 
     def __enter__(self) -> GcPauseTimer:
         gc.callbacks.append(self)

@@ -48,6 +48,9 @@ class _Reject(Exception):
     """Not certainly valid: the reference path decides (and names the error)."""
 
 
+_NOT_CERTAIN = (_Reject, TypeError, ValueError, OverflowError, KeyError, AttributeError)  # -> reference path
+
+
 def _numbers(values: Any) -> bool:
     return type(values) is list and set(map(type, values)) <= _NUMBER_TYPES
 
@@ -90,7 +93,7 @@ class FastValidator:
         try:
             seg = self._finish(w.id, w.dt, w.agent_ids, w.agent_types, w.length, w.width, w.stacked, w.valid,
                                w.poly_types, w.counts, w.points, w.map_id)
-        except (_Reject, TypeError, ValueError, OverflowError, KeyError, AttributeError):
+        except _NOT_CERTAIN:
             return None
         self.accepted += 1
         return seg
@@ -98,7 +101,7 @@ class FastValidator:
     def _attempt(self, fn: Callable[[Any], ValidatedSegment], value: Any) -> ValidatedSegment | None:
         try:
             seg = fn(value)
-        except (_Reject, TypeError, ValueError, OverflowError, KeyError, AttributeError):
+        except _NOT_CERTAIN:
             self.deferred += 1
             return None
         self.accepted += 1
