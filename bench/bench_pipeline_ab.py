@@ -117,9 +117,7 @@ def main() -> None:
         return worker(args)
     args.model = str(Path(args.model).resolve() if args.model else bench_service.pick_tiny())
     if args.threads < 0:  # this checkout's rule, passed down so that both trees run the same
-        from service.config import default_intra_op_threads
-
-        args.threads = default_intra_op_threads(1)
+        args.threads = bench_service.server_threads()
     trees = {"this checkout": REPO}
     if args.reference_src is not None:
         trees = {"reference": args.reference_src.resolve(), **trees}

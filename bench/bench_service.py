@@ -562,9 +562,9 @@ class Reference:
     what the server's model thread runs)."""
 
     def __init__(self, model: Path, segments: list[dict], buckets: dict,
-                 maps_dir: Path | None = None, intra_op_threads: int = 0) -> None:
-        """`intra_op_threads`: onnxruntime's threads, as the measured server sets them
-        (`service.config.default_intra_op_threads`; 0 = onnxruntime's default)."""
+                 maps_dir: Path | None = None, intra_op_threads: int | None = None) -> None:
+        """`intra_op_threads`: onnxruntime's threads; None = as a one-worker server sets them
+        (`service.config.default_intra_op_threads`), 0 = onnxruntime's default."""
         from service.config import load_service_config
         from service.core import ScoringCore, load_maps
         from service.metrics import Metrics
@@ -573,7 +573,7 @@ class Reference:
         self.rt = ModelRuntime(
             model,
             providers=("CPUExecutionProvider",),
-            intra_op_threads=intra_op_threads,
+            intra_op_threads=server_threads() if intra_op_threads is None else intra_op_threads,
             max_batch_segments=buckets["max_batch"],
             batch_buckets=buckets["batch"],
             agent_buckets=buckets["agents"],
@@ -633,6 +633,14 @@ class Reference:
         ort["pipeline"] = done / (time.perf_counter() - t0)
         ort["pipeline_cpu_ms"] = 1000 * (time.process_time() - c0) / done
         return ort
+
+
+def server_threads() -> int:
+    """onnxruntime threads of a one-worker server of this checkout (imported only when asked for:
+    bench_pipeline_ab passes its count to an older tree's Reference, whose service lacks it)."""
+    from service.config import default_intra_op_threads
+
+    return default_intra_op_threads(1)
 
 
 def _with_reference(r: dict[str, float], reference: Reference, seconds: float) -> dict[str, float]:
@@ -706,9 +714,7 @@ def main() -> None:
         settings["off"] += ["--maps", str(maps_dir)]
     if "batching-off" in skip:
         del settings["off"]
-    from service.config import default_intra_op_threads
-
-    reference = Reference(model, segments, buckets, maps_dir, default_intra_op_threads(1))  # as the server
+    reference = Reference(model, segments, buckets, maps_dir)  # onnxruntime threads as the server
     rows: list[dict] = []
     half: list[dict] = []
     workers: list[dict] = []

@@ -40,11 +40,8 @@ def batch_costs(model: Path, recording: Path, seconds: float) -> dict[int, float
     import bench_service
     from service_support import real_segments
 
-    from service.config import default_intra_op_threads
-
     buckets = bench_service.server_buckets(max(SIZES))
-    reference = bench_service.Reference(model, real_segments(recording, 64), buckets,
-                                        intra_op_threads=default_intra_op_threads(1))  # as the server
+    reference = bench_service.Reference(model, real_segments(recording, 64), buckets)  # threads as the server
     return {k: 1000.0 * k / reference.measure(k, seconds)["pipeline"] for k in SIZES}
 
 
