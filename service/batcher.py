@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import concurrent.futures
+import contextlib
 import dataclasses
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -105,29 +106,36 @@ class WaitEstimate:
 
 
 class Batcher:
-    """See module docstring. Create inside the running event loop; call `start()` once."""
+    """See module docstring. Create inside the running event loop; call `start()` once.
+
+    Threads: `submit`, `result`, `close` and `drained` run on the event loop; batch collection,
+    the model call and the batch's bookkeeping run on the model thread, which takes its next batch
+    as soon as the last one ends instead of waiting for the event loop to hand it over (on a
+    loaded event loop that hand-over cost milliseconds per batch). Queued jobs, job states and
+    the counters are shared under one lock; futures are resolved on the event loop only."""
 
     def __init__(self, compute: ComputeFn, policy: BatchPolicy, metrics: Metrics) -> None:
         self._compute = compute
         self.policy = policy
         self.metrics = metrics
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)  # new work, or closed
         self._groups: dict[int, collections.deque[Job]] = {}  # agent bucket -> queued jobs, oldest first
-        self._arrived = asyncio.Event()
         self._last_submit: float | None = None
         self._gap_s = 0.0  # smoothed time between requests (0 until measured: wait for company)
         self._last_done = -math.inf  # perf_counter when the model last finished a batch
-        self._depth = 0  # accepted, not yet computing (queue + holdover + batch being collected)
+        self._depth = 0  # accepted, not yet computing (queue + batch being collected)
         self._closed = False
-        self._executor = concurrent.futures.ThreadPoolExecutor(
-            max_workers=1, thread_name_prefix="riskscreen-model"
-        )
-        self._worker: asyncio.Task | None = None
+        self._abandon_queue = False  # drain timed out: the model thread takes no further batch
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._finished: asyncio.Future | None = None  # resolved when the model thread has ended
         self._computing: list[Job] = []
         self.batches_run = 0
         self.segments_computed = 0
         self.wait_estimate = WaitEstimate()
 
-    # -- producer side ---------------------------------------------------------------------
+    # -- producer side (event loop) ----------------------------------------------------------
 
     @property
     def depth(self) -> int:
@@ -138,46 +146,62 @@ class Batcher:
         return self._closed
 
     def start(self) -> None:
-        self._worker = asyncio.get_running_loop().create_task(self._run(), name="riskscreen-batcher")
+        self._loop = asyncio.get_running_loop()
+        self._finished = self._loop.create_future()
+        self._thread = threading.Thread(target=self._run, name="riskscreen-model", daemon=True)
+        self._thread.start()
 
     def submit(self, segments: Sequence[tuple[Segment, int]], deadline: float) -> list[Job]:
         """Queue (segment, n_agents) pairs as one unit: all are accepted or none (QueueFull/Draining)."""
-        if self._closed:
-            self.metrics.rejections.labels("draining").inc(len(segments))
-            raise Draining("the server is shutting down and accepts no new work")
-        if self._depth + len(segments) > self.policy.max_queue_segments:
-            self.metrics.rejections.labels("queue_full").inc(len(segments))
-            raise QueueFull(
-                f"queue full ({self._depth} of {self.policy.max_queue_segments} segments waiting); retry",
-                self.estimated_wait_s(0),
-            )
-        now = time.perf_counter()
-        wait = self.estimated_wait_s(len(segments))
-        if wait is not None and now + wait > deadline:  # refuse now rather than expire in the queue
-            self.metrics.rejections.labels("deadline_unmeetable").inc(len(segments))
-            raise QueueFull(
-                f"estimated wait {1000 * wait:.0f} ms exceeds the request's deadline "
-                f"({1000 * max(0.0, deadline - now):.0f} ms); retry later or with a longer deadline",
-                self.estimated_wait_s(0),
-            )
         loop = asyncio.get_running_loop()
-        if self._last_submit is not None:
-            self._gap_s += GAP_SMOOTHING * ((now - self._last_submit) - self._gap_s)
-        self._last_submit = now
-        bucket = self.policy.bucket
-        jobs = [Job(seg, n, bucket(n), now, deadline, loop.create_future()) for seg, n in segments]
-        for job in jobs:
-            self._groups.setdefault(job.bucket, collections.deque()).append(job)
-        self._depth += len(jobs)
-        self.metrics.queue_depth.set(self._depth)
-        self._arrived.set()
+        with self._wake:
+            if self._closed:
+                self.metrics.rejections.labels("draining").inc(len(segments))
+                raise Draining("the server is shutting down and accepts no new work")
+            if self._depth + len(segments) > self.policy.max_queue_segments:
+                self.metrics.rejections.labels("queue_full").inc(len(segments))
+                raise QueueFull(
+                    f"queue full ({self._depth} of {self.policy.max_queue_segments} segments waiting); retry",
+                    self._wait_s(0),
+                )
+            now = time.perf_counter()
+            wait = self._wait_s(len(segments))
+            if wait is not None and now + wait > deadline:  # refuse now rather than expire in the queue
+                self.metrics.rejections.labels("deadline_unmeetable").inc(len(segments))
+                raise QueueFull(
+                    f"estimated wait {1000 * wait:.0f} ms exceeds the request's deadline "
+                    f"({1000 * max(0.0, deadline - now):.0f} ms); retry later or with a longer deadline",
+                    self._wait_s(0),
+                )
+            if self._last_submit is not None:
+                self._gap_s += GAP_SMOOTHING * ((now - self._last_submit) - self._gap_s)
+            self._last_submit = now
+            bucket = self.policy.bucket
+            jobs = [Job(seg, n, bucket(n), now, deadline, loop.create_future()) for seg, n in segments]
+            for job in jobs:
+                self._groups.setdefault(job.bucket, collections.deque()).append(job)
+            self._depth += len(jobs)
+            self.metrics.queue_depth.set(self._depth)
+            self._wake.notify()
         return jobs
 
     def estimated_wait_s(self, extra: int) -> float | None:
         """Estimated seconds until what is queued or computing, plus `extra` segments, is answered."""
+        with self._lock:
+            return self._wait_s(extra)
+
+    def _wait_s(self, extra: int) -> float | None:
         queued = self._depth + len(self._computing) + extra
         policy = self.policy
         return self.wait_estimate.wait_s(queued, policy.max_batch_segments, policy.max_queue_delay_s)
+
+    def _settle(self, job: Job, state: str) -> bool:
+        """Move a job the model thread has not taken to `state` (True), or leave it (False)."""
+        with self._lock:
+            if job.state != QUEUED:
+                return False
+            job.state = state
+            return True
 
     async def result(self, job: Job) -> dict[str, Any]:
         """Wait for the job; DeadlineExceeded when its deadline passes while it is still queued."""
@@ -187,54 +211,69 @@ class Batcher:
                 raise TimeoutError
             return await asyncio.wait_for(asyncio.shield(job.future), timeout=max(remaining, 0.0))
         except TimeoutError:
-            if job.state == QUEUED:
-                job.state = ABANDONED
+            if self._settle(job, ABANDONED):
                 self.metrics.rejections.labels("deadline").inc()
                 raise DeadlineExceeded(
                     f"deadline passed after {1000 * (time.perf_counter() - job.enqueued):.0f} ms in the queue"
                 ) from None
-            return await job.future  # already being computed: the answer is moments away
+            return await job.future  # already being computed (or answered): moments away
         except asyncio.CancelledError:
-            if job.state == QUEUED:
-                job.state = ABANDONED  # the caller went away: do not compute for nobody
+            self._settle(job, ABANDONED)  # the caller went away: do not compute for nobody
             raise
 
-    # -- consumer side ---------------------------------------------------------------------
-
     def close(self) -> None:
-        """Stop accepting; the worker answers what is queued, then ends (await `drained`)."""
-        self._closed = True
-        self._arrived.set()
+        """Stop accepting; the model thread answers what is queued, then ends (await `drained`)."""
+        with self._wake:
+            self._closed = True
+            self._wake.notify()
 
     async def drained(self, timeout: float) -> bool:
         """Wait until every accepted job is answered; after `timeout`, answer the rest Draining."""
-        if self._worker is None:
+        if self._finished is None:
             return True
         try:
-            await asyncio.wait_for(asyncio.shield(self._worker), timeout)
+            await asyncio.wait_for(asyncio.shield(self._finished), timeout)
             return True
         except TimeoutError:
-            self._worker.cancel()
             gone = Draining("the server shut down before this segment was scored")
-            for job in self._computing:  # the model call outlived the grace period
+            with self._wake:
+                self._abandon_queue = True
+                computing = list(self._computing)
+                pending = self._take_all_queued()
+                self._wake.notify()
+            for job in computing:  # the model call outlived the grace period
                 if not job.future.done():
                     job.future.set_exception(gone)
-            self._fail_all_queued(gone)
+            self._fail(pending, gone)
             return False
-        finally:
-            self._executor.shutdown(wait=False, cancel_futures=True)
 
-    def _fail_all_queued(self, exc: Exception) -> None:
-        pending = [job for group in self._groups.values() for job in group]
-        self._groups.clear()
+    def _take_all_queued(self) -> list[Job]:
+        """(lock held) Every queued job, off the queue, marked DONE; those that were still wanted."""
+        pending = [job for group in self._groups.values() for job in group if job.state == QUEUED]
         for job in pending:
-            if job.state == QUEUED and not job.future.done():
-                job.future.set_exception(exc)
+            job.state = DONE
+        self._groups.clear()
         self._depth = 0
         self.metrics.queue_depth.set(0)
+        return pending
+
+    @staticmethod
+    def _fail(jobs: Sequence[Job], exc: Exception) -> None:
+        """(event loop) Answer `jobs` with `exc` (those nobody answered yet)."""
+        for job in jobs:
+            if not job.future.done():
+                job.future.set_exception(exc)
+
+    def _post(self, callback: Callable[..., None], *args: Any) -> None:
+        """(model thread) Run `callback(*args)` on the event loop; dropped once the loop is closed."""
+        with contextlib.suppress(RuntimeError):  # the loop closed (the process is ending): nobody to answer
+            self._loop.call_soon_threadsafe(callback, *args)  # type: ignore[union-attr]
+
+    # -- consumer side (model thread) --------------------------------------------------------
 
     def _discard_dead_heads(self, now: float) -> None:
-        """Drop abandoned jobs and answer expired ones at the head of every group (never computed)."""
+        """(lock held) Drop abandoned jobs and answer expired ones at the head of every group."""
+        expired = []
         for key in list(self._groups):
             group = self._groups[key]
             while group and (group[0].state != QUEUED or now >= group[0].deadline):
@@ -242,13 +281,16 @@ class Batcher:
                 self._depth -= 1
                 if job.state == QUEUED:  # expired before anyone waited on it
                     job.state = DONE
-                    self.metrics.rejections.labels("deadline").inc()
-                    job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
+                    expired.append(job)
             if not group:
                 del self._groups[key]
         self.metrics.queue_depth.set(self._depth)
+        if expired:
+            self.metrics.rejections.labels("deadline").inc(len(expired))
+            self._post(self._fail, expired, DeadlineExceeded("deadline passed while queued"))
 
     def _oldest_group(self) -> collections.deque[Job] | None:
+        """(lock held)"""
         self._discard_dead_heads(time.perf_counter())
         if not self._groups:
             return None
@@ -260,32 +302,29 @@ class Batcher:
         p = self.policy
         return max(1, min(p.max_batch_segments, p.max_batch_agents // max(1, group[0].bucket)))
 
-    async def _collect(self) -> list[Job] | None:
-        """The next batch (jobs of one agent bucket); None when closed and nothing is queued."""
+    def _collect(self) -> list[Job] | None:
+        """(lock held) The next batch (jobs of one agent bucket), waiting for work as the module
+        docstring says; None when closed and nothing is queued, or when the drain gave up."""
         p = self.policy
         while True:
+            if self._abandon_queue:
+                return None
             group = self._oldest_group()
             if group is not None:
                 break
             if self._closed:
                 return None
-            self._arrived.clear()
-            await self._arrived.wait()
+            self._wake.wait()
         until = group[0].enqueued + p.max_queue_delay_s
         # the model is idle here: wait for company only while more is likely to come in time
         while not self._closed and len(group) < self._cap(group):
             left = until - time.perf_counter()
             if left <= 0 or self._gap_s > left:
                 break
-            self._arrived.clear()
-            try:
-                await asyncio.wait_for(self._arrived.wait(), left)
-            except TimeoutError:
-                break
-            group = self._oldest_group() or group
-        group = self._oldest_group()
-        if group is None:  # everything expired or was abandoned while waiting
-            return []
+            self._wake.wait(left)
+            group = self._oldest_group()
+            if group is None:  # everything expired or was abandoned while waiting
+                return []
         take = min(len(group), self._cap(group))
         if p.double_buffer and group[0].enqueued < self._last_done:
             # a backlog that formed while the model was busy: leave about half of it queued, so the
@@ -301,35 +340,47 @@ class Batcher:
             self._groups = {k: g for k, g in self._groups.items() if g}
         return batch
 
-    async def _run(self) -> None:
-        loop = asyncio.get_running_loop()
-        while True:
-            batch = await self._collect()
-            if batch is None:
-                return
-            live = self._begin_batch(batch)
-            if not live:
-                continue
-            segments = [job.segment for job in live]
-            t0 = time.perf_counter()
-            self._computing = live
-            try:
-                results = await loop.run_in_executor(self._executor, self._compute, segments)
-                if len(results) != len(live):
-                    raise RuntimeError(f"model returned {len(results)} results for {len(live)} segments")
-                error = None
-            except Exception:  # noqa: BLE001 - every job must still get an answer
-                log.exception("model call failed for a batch of %d segments", len(live))
-                results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
+    def _run(self) -> None:
+        """The model thread: collect a batch, compute it, post its answers; until closed and empty."""
+        try:
+            while True:
+                try:
+                    with self._wake:
+                        batch = self._collect()
+                        if batch is None:
+                            return
+                        live = self._begin_batch(batch)
+                        self._computing = live
+                except Exception:  # noqa: BLE001 - a bug here must not stop the model; the jobs
+                    # it held are answered DeadlineExceeded when their deadlines pass (result())
+                    log.exception("the batcher failed to collect a batch")
+                    time.sleep(0.01)
+                    continue
+                if live:
+                    self._compute_batch(live)
+        finally:
+            self._post(_resolve, self._finished)
+
+    def _compute_batch(self, live: list[Job]) -> None:
+        t0 = time.perf_counter()
+        try:
+            results = self._compute([job.segment for job in live])
+            if len(results) != len(live):
+                raise RuntimeError(f"model returned {len(results)} results for {len(live)} segments")
+            error = None
+        except Exception:  # noqa: BLE001 - every job must still get an answer
+            log.exception("model call failed for a batch of %d segments", len(live))
+            results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
+        with self._lock:
             compute_s = self._end_compute(t0)
             self._record_batch(live, compute_s)
-            self._answer(live, results, error, compute_s)
+        self._post(self._answer, live, results, error, compute_s)
 
     def _begin_batch(self, batch: list[Job]) -> list[Job]:
-        """Take `batch` off the queue: the jobs still wanted and in time (RUNNING, returned), the
-        expired ones answered DeadlineExceeded, the abandoned ones dropped."""
+        """(lock held) Take `batch` off the queue: the jobs still wanted and in time (RUNNING,
+        returned), the expired ones answered DeadlineExceeded, the abandoned ones dropped."""
         now = time.perf_counter()
-        live = []
+        live, expired = [], []
         for job in batch:
             self._depth -= 1
             if job.state == QUEUED and now < job.deadline:
@@ -338,22 +389,24 @@ class Batcher:
                 live.append(job)
             elif job.state == QUEUED:  # expired before anyone waited on it
                 job.state = DONE
-                self.metrics.rejections.labels("deadline").inc()
-                job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
+                expired.append(job)
         self.metrics.queue_depth.set(self._depth)
+        if expired:
+            self.metrics.rejections.labels("deadline").inc(len(expired))
+            self._post(self._fail, expired, DeadlineExceeded("deadline passed while queued"))
         for job in live:
             self.metrics.queue_seconds.observe(job.queue_s)
         return live
 
     def _end_compute(self, t0: float) -> float:
-        """Seconds the model call started at `t0` took; the model is idle again from now on."""
+        """(lock held) Seconds the model call started at `t0` took; the model is idle again from now on."""
         self._last_done = time.perf_counter()
         compute_s = self._last_done - t0
         self._computing = []
         return compute_s
 
     def _record_batch(self, live: list[Job], compute_s: float) -> None:
-        """Counters, the wait estimate and the batch metrics (real and padded agent rows) of one call."""
+        """(lock held) Counters, the wait estimate and the batch metrics (real and padded agent rows)."""
         self.batches_run += 1
         self.segments_computed += len(live)
         self.wait_estimate.observe(len(live), compute_s)
@@ -368,7 +421,7 @@ class Batcher:
         self.metrics.worker_segments.inc(len(live))
 
     def _answer(self, live: list[Job], results: list[Any], error: Exception | None, compute_s: float) -> None:
-        """Resolve every computed job's future: the whole call's error, its own error, or its result."""
+        """(event loop) Resolve each computed job's future: the call's error, its own error, or its result."""
         for job, res in zip(live, results, strict=True):
             job.state = DONE
             job.compute_s = compute_s
@@ -380,3 +433,9 @@ class Batcher:
                 job.future.set_exception(ComputeFailed(f"scoring failed: {res}"))
             else:
                 job.future.set_result(res)
+
+
+def _resolve(future: asyncio.Future | None) -> None:
+    """(event loop) Mark the model thread ended."""
+    if future is not None and not future.done():
+        future.set_result(None)

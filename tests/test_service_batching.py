@@ -13,6 +13,7 @@ from service_support import build_test_model, make_segment
 from service.batcher import Batcher, BatchPolicy
 from service.config import load_service_config
 from service.core import ScoringCore
+from service.errors import DeadlineExceeded, QueueFull
 from service.metrics import Metrics
 from service.runtime import ModelRuntime
 
@@ -153,3 +154,94 @@ def test_pad_axis_equals_numpy_pad():
             got = _pad_axis(a, axis, a.shape[axis] + 5)
             assert got.dtype == a.dtype and np.array_equal(got, np.pad(a, widths))
 
+
+
+def test_the_model_thread_takes_the_next_batch_while_the_event_loop_is_busy():
+    """Batches follow each other on the model thread: a blocked event loop (parsing, answering)
+    does not hold the next batch back, as handing each batch over from the loop did."""
+
+    async def main():
+        rec = _Recorder()
+        slow = lambda segs: (time.sleep(0.05), rec(segs))[1]  # noqa: E731
+        b = Batcher(slow, BatchPolicy(1, 100, 0.0, 10), Metrics())
+        b.start()
+        jobs = b.submit([(_Seg(i), 1) for i in range(3)], time.perf_counter() + 30)
+        time.sleep(0.6)  # the event loop runs nothing meanwhile
+        computed_while_blocked = list(rec.batches)
+        results = await asyncio.gather(*(b.result(j) for j in jobs))
+        b.close()
+        await b.drained(5)
+        return computed_while_blocked, results
+
+    computed, results = asyncio.run(main())
+    assert computed == [["s0"], ["s1"], ["s2"]]
+    assert [r["id"] for r in results] == ["s0", "s1", "s2"]
+
+
+def test_work_after_expired_heads_is_computed_and_the_expired_never_are():
+    """Every queued job expires while the model waits for company; later work still runs."""
+
+    async def main():
+        rec = _Recorder()
+        b = Batcher(rec, BatchPolicy(64, 1000, max_queue_delay_s=0.8, max_queue_segments=10), Metrics())
+        b.start()
+        outcomes = []
+        for name, deadline in (("late", 0.1), ("later", 0.2)):
+            job = b.submit([(_Seg(name), 1)], time.perf_counter() + deadline)[0]
+            outcomes.append(await asyncio.gather(b.result(job), return_exceptions=True))
+        while b.depth:
+            await asyncio.sleep(0.01)
+        job = b.submit([(_Seg("after"), 1)], time.perf_counter() + 10)[0]
+        outcomes.append(await asyncio.wait_for(b.result(job), 5))
+        b.close()
+        await b.drained(5)
+        return rec.batches, outcomes
+
+    batches, outcomes = asyncio.run(main())
+    assert all(isinstance(o[0], DeadlineExceeded) for o in outcomes[:2])
+    assert outcomes[2]["id"] == "safter" and batches == [["safter"]]
+
+
+def test_concurrent_submits_deadlines_and_cancels_answer_every_job_once():
+    """Random arrivals, deadlines and cancellations from the event loop against the model thread:
+    every accepted job ends answered, expired or cancelled; none abandoned before it was taken is
+    computed; the queue depth returns to 0."""
+    rng = np.random.default_rng(7)
+
+    async def main():
+        rec = _Recorder()
+        slow = lambda segs: (time.sleep(0.002), rec(segs))[1]  # noqa: E731
+        b = Batcher(slow, BatchPolicy(4, 1000, 0.001, 1000, batch_sizes=(1, 2, 4)), Metrics())
+        b.start()
+        tasks, jobs, refused = [], [], 0
+        for i in range(300):
+            deadline = time.perf_counter() + float(rng.choice([0.001, 0.02, 5.0]))
+            try:
+                job = b.submit([(_Seg(i), int(rng.integers(1, 9)))], deadline)[0]
+            except QueueFull:  # admission: the estimated wait exceeds the deadline
+                refused += 1
+                continue
+            jobs.append(job)
+            tasks.append(asyncio.ensure_future(b.result(job)))
+            if rng.random() < 0.2:
+                tasks[int(rng.integers(0, len(tasks)))].cancel()
+            if rng.random() < 0.3:
+                await asyncio.sleep(0.001)
+        outcomes = await asyncio.gather(*tasks, return_exceptions=True)
+        b.close()
+        assert await b.drained(10)
+        return rec.batches, jobs, outcomes, b.depth, refused
+
+    batches, jobs, outcomes, depth, refused = asyncio.run(main())
+    assert len(jobs) + refused == 300
+    computed = [i for x in batches for i in x]
+    assert len(computed) == len(set(computed))  # nothing computed twice
+    assert depth == 0
+    for job, outcome in zip(jobs, outcomes, strict=True):
+        assert isinstance(outcome, dict | DeadlineExceeded | asyncio.CancelledError)
+        if isinstance(outcome, dict):
+            assert outcome["id"] == job.segment.id and job.segment.id in computed
+        if job.state == "abandoned":  # left before the model took it: never computed
+            assert job.segment.id not in computed
+    kinds = {type(o) for o in outcomes}
+    assert dict in kinds and DeadlineExceeded in kinds
