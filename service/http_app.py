@@ -29,6 +29,7 @@ from starlette.requests import ClientDisconnect
 
 from service.core import InputError, ScoringCore
 from service.errors import PayloadTooLarge, ServiceError, WrongContentType
+from service.json_scan import json_shape
 from service.logs import log_request
 from service.metrics import Metrics
 from service.runtime import ModelRuntime
@@ -162,11 +163,15 @@ def _load_json(body: bytes) -> Any:
     """orjson for speed; the standard parser as the fallback, which reads NaN / Infinity literals
     so that validation can name the field they are in (and words other errors its own way).
 
-    Before parsing, the nesting depth is capped at MAX_JSON_DEPTH (a cheap scan of the bytes);
+    Before parsing, the nesting depth is capped at MAX_JSON_DEPTH (a compiled scan of the bytes,
+    service.json_scan, or strings emptied and a bracket table when a string is left open);
     after it, duplicate object keys are refused: the colons outside strings must match the keys
     parsed, and only when they do not is the body re-read key by key to name the duplicate."""
-    stripped = _outside_strings(body)
-    depth = json_nesting_depth(stripped)
+    shape = json_shape(body)  # one compiled pass; None (a string left open): the regex form
+    if shape is None:
+        stripped = _outside_strings(body)
+        shape = json_nesting_depth(stripped), stripped.count(b":")
+    depth, colons = shape
     if depth > MAX_JSON_DEPTH:
         msg = f"JSON nested {depth} levels deep; at most {MAX_JSON_DEPTH} are allowed"
         raise InputError.one("body", msg, "json_too_deep")
@@ -174,7 +179,7 @@ def _load_json(body: bytes) -> Any:
         payload = orjson.loads(body)
     except orjson.JSONDecodeError:
         payload = json.loads(body)
-    if stripped.count(b":") != _count_parsed_keys(payload):
+    if colons != _count_parsed_keys(payload):
         json.loads(body, object_pairs_hook=_no_duplicate_keys)  # raises InputError naming the key
     return payload
 

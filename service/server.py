@@ -67,11 +67,13 @@ def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
 
 
 def _warm_up(runtime: Any) -> None:
-    """Every shape bucket and compiled loop once before ready: the model's, and the gRPC reader's."""
-    from service import wire_read
+    """Every shape bucket and compiled loop once before ready: the model's, the gRPC reader's and
+    the JSON body scan's."""
+    from service import json_scan, wire_read
 
     runtime.warm_up()
     wire_read.warm_up()
+    json_scan.warm_up()
 
 
 def freeze_startup_heap() -> None:

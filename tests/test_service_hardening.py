@@ -101,6 +101,54 @@ def test_nesting_depth_equals_a_byte_loop_on_random_and_real_bodies(gl_recording
         assert json_nesting_depth(stripped) == _depth_by_loop(stripped) > 3
 
 
+def _string_left_open(text: bytes) -> bool:
+    """A byte loop: does `text` end inside a JSON string (escapes skipped)?"""
+    inside, i = False, 0
+    while i < len(text):
+        if inside and text[i] == ord("\\"):
+            i += 2
+            continue
+        if text[i] == ord('"'):
+            inside = not inside
+        i += 1
+    return inside or (i > len(text))
+
+
+def test_compiled_json_scan_equals_the_regex_form_on_random_and_real_bodies(gl_recording_path):
+    """service.json_scan: same depth and colons outside strings as emptying the strings with the
+    regular expression and counting; None exactly when a string is left open."""
+    import numpy as np
+    from service_support import real_segments
+
+    from service.http_app import _outside_strings, json_nesting_depth
+    from service.json_scan import json_shape
+
+    def regex_form(text: bytes) -> tuple[int, int]:
+        stripped = _outside_strings(text)
+        return json_nesting_depth(stripped), stripped.count(b":")
+
+    rng = np.random.default_rng(11)
+    alphabet = np.frombuffer(b'[]{}:,"\\1 a\xc3\xa9', np.uint8)
+    opened = closed = 0
+    for size in [0, 1, 2, 3, 7, 40, 300, 3_000]:
+        for _ in range(60):
+            text = alphabet[rng.integers(0, alphabet.size, size)].tobytes()
+            shape = json_shape(text)
+            if _string_left_open(text):
+                assert shape is None, text[:80]
+                opened += 1
+            else:
+                assert shape == regex_form(text), text[:80]
+                closed += 1
+    assert opened > 50 and closed > 50  # both branches met
+    for text in [b"", b'"', b'"\\', b'""', b'"\\""', b'{"a:b": "[{"}', b"]]]][[", b"[" * 70 + b"]" * 70]:
+        shape = json_shape(text)
+        assert shape is None if _string_left_open(text) else shape == regex_form(text), text
+    for seg in real_segments(gl_recording_path, 3):
+        text = json.dumps(seg).encode()
+        assert json_shape(text) == regex_form(text) and json_shape(text)[0] > 3
+
+
 def test_brackets_inside_strings_do_not_count_as_nesting(server):
     seg = make_segment("[[[[" * 20 + '\\"{{{{' * 20)
     r = httpx.post(server.http_url + "/score", json=seg, timeout=10)
