@@ -243,13 +243,13 @@ def create_app(core: ScoringCore) -> FastAPI:
         docs_url=None,  # served below from the installed swagger-ui-bundle: works offline
         redoc_url=None,
     )
-    _add_score_route(app, core)
+    score = _add_score_route(app, core)
     _add_health_routes(app, core)
     _add_info_routes(app, core)
     _add_inference_protocol_routes(app, core)
     _add_docs(app)
     app.openapi = _openapi_with_segment_models(app, core.schemas)
-    app.add_middleware(_RequestContext, metrics=core.metrics, api_keys=load_api_keys(core.cfg))
+    app.add_middleware(_RequestContext, metrics=core.metrics, api_keys=load_api_keys(core.cfg), score=score)
     return app
 
 
@@ -280,8 +280,10 @@ class _RequestContext:
     thread's GIL) pays per request. Route handlers read and write `request.state`, which is this
     scope's "state" dict."""
 
-    def __init__(self, app: Any, metrics: Metrics, api_keys: list[bytes]) -> None:
-        self.app, self.metrics, self.api_keys = app, metrics, api_keys
+    def __init__(
+        self, app: Any, metrics: Metrics, api_keys: list[bytes], score: Callable[[Request], Any] | None = None
+    ) -> None:
+        self.app, self.metrics, self.api_keys, self.score = app, metrics, api_keys, score
 
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
@@ -315,6 +317,12 @@ class _RequestContext:
             ):
                 state["error"] = "missing or unknown API key"
                 await _unauthenticated(rid)(scope, receive, send_with_id)
+            elif self.score is not None and path == "/score" and scope["method"] == "POST":
+                # the route's own handler, without the router, its exception and exit-stack
+                # middlewares and FastAPI's parameter solving (it takes the Request and answers
+                # every error itself): CPU per request on the loop the model thread's GIL shares
+                response = await self.score(Request(scope, receive))
+                await response(scope, receive, send_with_id)
             else:
                 await self.app(scope, receive, send_with_id)
         except Exception as exc:  # noqa: BLE001 - answered, logged and counted like any other error
@@ -406,8 +414,9 @@ def _service_error_response(
     return _error(exc.http_status, exc.code, str(exc), rid, headers=headers, detail=exc.detail)
 
 
-def _add_score_route(app: FastAPI, core: ScoringCore) -> None:
-    """POST /score: read, parse and validate the body, queue its segments, answer their results."""
+def _add_score_route(app: FastAPI, core: ScoringCore) -> Callable[[Request], Any]:
+    """POST /score: read, parse and validate the body, queue its segments, answer their results.
+    Returns the handler, which _RequestContext calls itself (the route documents it)."""
     schemas = core.schemas
     # parsing large bodies: its own threads (not the model's, not asyncio's default executor)
     decode_pool = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="riskscreen-decode")
@@ -447,6 +456,8 @@ def _add_score_route(app: FastAPI, core: ScoringCore) -> None:
         return Response(
             dump_json(results if isinstance(payload, list) else results[0]), media_type="application/json"
         )
+
+    return score
 
 
 def _add_health_routes(app: FastAPI, core: ScoringCore) -> None:

@@ -457,6 +457,53 @@ def test_before_warm_up_ends_live_is_200_ready_503_and_work_is_refused(test_mode
     assert ready_after.status_code == 200 and ok.status_code == 200 and ok.json()["id"] == "later"
 
 
+def test_post_score_is_answered_by_its_handler_without_the_router(test_model):
+    """_RequestContext calls the /score handler itself (the route stays for the OpenAPI document):
+    with the route taken out of the router, POST /score still answers, with the same bytes and
+    errors; other methods still get the router's 405, and other paths its routes."""
+    import httpx
+
+    from service.config import load_service_config
+    from service.core import ScoringCore
+    from service.http_app import create_app
+
+    async def main():
+        cfg = load_service_config(overrides={"model": str(test_model)}, environ={})
+        rt = ModelRuntime(
+            test_model, providers=("CPUExecutionProvider",), batch_buckets=(1,), max_batch_segments=1
+        )
+        core = ScoringCore(cfg, rt, Metrics())
+        core.ready = True
+        core.batcher.start()
+        answers = []
+        for routed in (True, False):
+            app = create_app(core)
+            if not routed:
+                app.router.routes = [r for r in app.router.routes if getattr(r, "path", "") != "/score"]
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t") as c:
+                answers.append([
+                    await c.post("/score", json=make_segment("one")),
+                    await c.post("/score", content=b"{", headers={"content-type": "application/json"}),
+                    await c.post("/score", content=b"{}", headers={"content-type": "text/plain"}),
+                    await c.get("/score"),
+                    await c.get("/v2/health/live"),
+                ])
+        core.batcher.close()
+        await core.batcher.drained(5)
+        return answers
+
+    routed, direct = _run(main())
+    assert [r.status_code for r in direct] == [200, 422, 415, 404, 200]  # GET: no route left
+    assert [r.status_code for r in routed] == [200, 422, 415, 405, 200]
+    for a, b in zip(routed[:3], direct[:3], strict=True):
+        drop = {"request_id", "queue_ms", "compute_ms"}  # timings of each call
+        ja, jb = a.json(), b.json()
+        if isinstance(ja, dict):
+            ja, jb = ({k: v for k, v in j.items() if k not in drop} for j in (ja, jb))
+        assert ja == jb and a.headers["content-type"] == b.headers["content-type"]
+        assert "x-request-id" in b.headers
+
+
 def test_the_error_table_gives_every_answered_error_one_http_status_and_one_grpc_code():
     import grpc
 
