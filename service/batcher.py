@@ -1,4 +1,4 @@
-"""Dynamic batcher: one bounded queue in front of one model, computed in a worker thread.
+"""Dynamic batcher: one bounded queue in front of one model, batched and computed by a model thread.
 
 Each accepted segment is a Job with a future that is always resolved: with its result, or with
 one of the errors below. Queued jobs wait in one group per agent bucket (the padded agent count
@@ -10,11 +10,12 @@ largest allowed batch size (the runtime's batch buckets; the rest stay first in 
 are never padded with copies either. An idle model waits up to max_queue_delay_ms after a
 batch's first segment for more, but only while arrivals come faster than that (an estimate of the
 gap between requests), so a lone client is never delayed. Work that queued while the model was
-busy is taken at once, but about half of it (double buffering: the rest is the next batch, so
-the event loop answers one batch's clients while the model computes the next). Padded rows are
-counted (`riskscreen_batch_agent_rows_total{kind}`) beside the real agents. Jobs whose deadline
-passed while queued are answered DeadlineExceeded without being computed. `close()` stops new
-work; the worker still answers everything already queued.
+busy is taken at once, all of it within those limits, or about half of it with double_buffer
+(the rest is the next batch; it paid while the event loop handed every batch over to the model,
+and lost once the model thread took its own). Padded rows are counted
+(`riskscreen_batch_agent_rows_total{kind}`) beside the real agents. Jobs whose deadline passed
+while queued are answered DeadlineExceeded without being computed. `close()` stops new work; the
+model thread still answers everything already queued.
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ class BatchPolicy:
     max_queue_segments: int
     batch_sizes: tuple[int, ...] = ()  # allowed batch sizes (the runtime's buckets); () = any size
     agent_buckets: tuple[int, ...] = ()  # padded agent counts (the runtime's buckets); () = unpadded
-    double_buffer: bool = True  # work that piled up while the model was busy: take at most half
+    double_buffer: bool = False  # work that piled up while the model was busy: take at most half
 
     def bucket(self, agents: int) -> int:
         """The padded agent count of a segment with `agents` agents."""

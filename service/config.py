@@ -52,6 +52,10 @@ class ServiceConfig:
         1024, "most agent rows (segments x padded agents, a batch's estimated cost) in one model call"
     )
     max_queue_delay_ms: float = _knob(2.0, "ms the batcher waits after the first queued segment for more")
+    half_backlog: bool = _knob(
+        False, "take about half of a backlog that queued while the model was busy (double buffering; "
+        "off: all of it, within the batch limits)"
+    )
     max_queue_segments: int = _knob(1024, "bounded queue: segments waiting beyond this are refused (503)")
     default_deadline_ms: float = _knob(
         30000.0, "ms a request may wait in the queue when it names no deadline"

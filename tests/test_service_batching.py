@@ -56,18 +56,20 @@ def test_batches_hold_one_agent_bucket_oldest_group_first():
 
 
 def test_batches_are_cut_by_estimated_cost_in_agent_rows():
-    policy = BatchPolicy(8, 64, 0.05, 100, agent_buckets=(8, 32), double_buffer=False)
+    policy = BatchPolicy(8, 64, 0.05, 100, agent_buckets=(8, 32))
     batches, _, _ = _once(policy, [20] * 5 + [3] * 9)
     # bucket 32: at most 64 // 32 = 2 per batch; bucket 8: at most 8 (max_batch_segments)
     assert [len(b) for b in batches] == [2, 2, 1, 8, 1]
     assert [i for b in batches for i in b] == [f"s{i}" for i in range(14)]
 
 
-def test_a_backlog_is_taken_half_at_a_time_so_the_next_batch_is_ready():
+def _backlog_batches(double_buffer: bool) -> tuple[list, list]:
+    """One segment computing for 0.2 s while 8 more queue behind it: (batches, answers)."""
+
     async def main():
         rec = _Recorder()
         slow = lambda segs: (time.sleep(0.2), rec(segs))[1]  # noqa: E731
-        b = Batcher(slow, BatchPolicy(8, 1024, 0.0, 100), Metrics())
+        b = Batcher(slow, BatchPolicy(8, 1024, 0.0, 100, double_buffer=double_buffer), Metrics())
         b.start()
         jobs = b.submit([(_Seg(0), 1)], time.perf_counter() + 30)
         await asyncio.sleep(0.05)  # s0 is computing: the next 8 queue behind it
@@ -77,7 +79,18 @@ def test_a_backlog_is_taken_half_at_a_time_so_the_next_batch_is_ready():
         await b.drained(5)
         return rec.batches, results
 
-    batches, results = asyncio.run(main())
+    return asyncio.run(main())
+
+
+def test_a_backlog_is_taken_whole_by_default():
+    batches, results = _backlog_batches(double_buffer=False)
+    assert [r["id"] for r in results] == [f"s{i}" for i in range(9)]
+    assert [len(x) for x in batches] == [1, 8]
+    assert [i for x in batches for i in x] == [f"s{i}" for i in range(9)]
+
+
+def test_half_backlog_takes_a_backlog_half_at_a_time():
+    batches, results = _backlog_batches(double_buffer=True)
     assert [r["id"] for r in results] == [f"s{i}" for i in range(9)]
     assert [len(x) for x in batches] == [1, 4, 2, 1, 1]  # half of 8, half of 4, half of 2, the last
     assert [i for x in batches for i in x] == [f"s{i}" for i in range(9)]
