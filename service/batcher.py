@@ -374,7 +374,10 @@ class Batcher:
             results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
         with self._lock:
             compute_s = self._end_compute(t0)
-            self._record_batch(live, compute_s)
+            try:
+                self._record_batch(live, compute_s)
+            except Exception:  # noqa: BLE001 - the answers below must still be posted
+                log.exception("recording a batch of %d segments failed", len(live))
         self._post(self._answer, live, results, error, compute_s)
 
     def _begin_batch(self, batch: list[Job]) -> list[Job]:

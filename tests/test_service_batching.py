@@ -258,3 +258,25 @@ def test_concurrent_submits_deadlines_and_cancels_answer_every_job_once():
             assert job.segment.id not in computed
     kinds = {type(o) for o in outcomes}
     assert dict in kinds and DeadlineExceeded in kinds
+
+
+def test_a_batch_whose_bookkeeping_fails_is_still_answered():
+    """The model thread posts every computed batch's answers even if recording it raises (a
+    request whose job is computing waits for its answer without a deadline)."""
+
+    async def main():
+        rec, metrics = _Recorder(), Metrics()
+
+        def broken(*_):
+            raise RuntimeError("metrics backend down")
+
+        metrics.batch_segments.observe = broken
+        b = Batcher(rec, BatchPolicy(8, 100, 0.0, 10), metrics)
+        b.start()
+        jobs = b.submit([(_Seg(0), 1), (_Seg(1), 1)], time.perf_counter() + 30)
+        results = await asyncio.wait_for(asyncio.gather(*(b.result(j) for j in jobs)), 5)
+        b.close()
+        await b.drained(5)
+        return results
+
+    assert [r["id"] for r in asyncio.run(main())] == ["s0", "s1"]
