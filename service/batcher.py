@@ -10,7 +10,7 @@ largest allowed batch size (the runtime's batch buckets; the rest stay first in 
 are never padded with copies either. An idle model waits up to max_queue_delay_ms after a
 batch's first segment for more, but only while arrivals come faster than that (an estimate of the
 gap between requests), so a lone client is never delayed. Work that queued while the model was
-busy is taken at once, all of it within those limits, or about half of it with double_buffer
+busy is taken at once, all of it within those limits, or about half of it with half_backlog
 (the rest is the next batch; it paid while the event loop handed every batch over to the model,
 and lost once the model thread took its own). Padded rows are counted
 (`riskscreen_batch_agent_rows_total{kind}`) beside the real agents. Jobs whose deadline passed
@@ -62,7 +62,7 @@ class BatchPolicy:
     max_queue_segments: int
     batch_sizes: tuple[int, ...] = ()  # allowed batch sizes (the runtime's buckets); () = any size
     agent_buckets: tuple[int, ...] = ()  # padded agent counts (the runtime's buckets); () = unpadded
-    double_buffer: bool = False  # work that piled up while the model was busy: take at most half
+    half_backlog: bool = False  # work that piled up while the model was busy: take about half
 
     def bucket(self, agents: int) -> int:
         """The padded agent count of a segment with `agents` agents."""
@@ -286,9 +286,14 @@ class Batcher:
             if not group:
                 del self._groups[key]
         self.metrics.queue_depth.set(self._depth)
-        if expired:
-            self.metrics.rejections.labels("deadline").inc(len(expired))
-            self._post(self._fail, expired, DeadlineExceeded("deadline passed while queued"))
+        self._expire(expired)
+
+    def _expire(self, jobs: list[Job]) -> None:
+        """(lock held) Count `jobs`, taken off the queue past their deadline (marked DONE), and
+        have the event loop answer them DeadlineExceeded."""
+        if jobs:
+            self.metrics.rejections.labels("deadline").inc(len(jobs))
+            self._post(self._fail, jobs, DeadlineExceeded("deadline passed while queued"))
 
     def _oldest_group(self) -> collections.deque[Job] | None:
         """(lock held)"""
@@ -327,7 +332,7 @@ class Batcher:
             if group is None:  # everything expired or was abandoned while waiting
                 return []
         take = min(len(group), self._cap(group))
-        if p.double_buffer and group[0].enqueued < self._last_done:
+        if p.half_backlog and group[0].enqueued < self._last_done:
             # a backlog that formed while the model was busy: leave about half of it queued, so the
             # next batch is ready when this one ends and the event loop answers this one's clients
             # (and reads their next requests) while the model computes, instead of in turn
@@ -395,9 +400,7 @@ class Batcher:
                 job.state = DONE
                 expired.append(job)
         self.metrics.queue_depth.set(self._depth)
-        if expired:
-            self.metrics.rejections.labels("deadline").inc(len(expired))
-            self._post(self._fail, expired, DeadlineExceeded("deadline passed while queued"))
+        self._expire(expired)
         for job in live:
             self.metrics.queue_seconds.observe(job.queue_s)
         return live

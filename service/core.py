@@ -151,7 +151,7 @@ class ScoringCore:
                 cfg.max_queue_segments,
                 batch_sizes=runtime.buckets.batch,
                 agent_buckets=runtime.buckets.agents,
-                double_buffer=cfg.half_backlog,
+                half_backlog=cfg.half_backlog,
             ),
             metrics,
         )

@@ -63,13 +63,13 @@ def test_batches_are_cut_by_estimated_cost_in_agent_rows():
     assert [i for b in batches for i in b] == [f"s{i}" for i in range(14)]
 
 
-def _backlog_batches(double_buffer: bool) -> tuple[list, list]:
+def _backlog_batches(half_backlog: bool) -> tuple[list, list]:
     """One segment computing for 0.2 s while 8 more queue behind it: (batches, answers)."""
 
     async def main():
         rec = _Recorder()
         slow = lambda segs: (time.sleep(0.2), rec(segs))[1]  # noqa: E731
-        b = Batcher(slow, BatchPolicy(8, 1024, 0.0, 100, double_buffer=double_buffer), Metrics())
+        b = Batcher(slow, BatchPolicy(8, 1024, 0.0, 100, half_backlog=half_backlog), Metrics())
         b.start()
         jobs = b.submit([(_Seg(0), 1)], time.perf_counter() + 30)
         await asyncio.sleep(0.05)  # s0 is computing: the next 8 queue behind it
@@ -83,14 +83,14 @@ def _backlog_batches(double_buffer: bool) -> tuple[list, list]:
 
 
 def test_a_backlog_is_taken_whole_by_default():
-    batches, results = _backlog_batches(double_buffer=False)
+    batches, results = _backlog_batches(half_backlog=False)
     assert [r["id"] for r in results] == [f"s{i}" for i in range(9)]
     assert [len(x) for x in batches] == [1, 8]
     assert [i for x in batches for i in x] == [f"s{i}" for i in range(9)]
 
 
 def test_half_backlog_takes_a_backlog_half_at_a_time():
-    batches, results = _backlog_batches(double_buffer=True)
+    batches, results = _backlog_batches(half_backlog=True)
     assert [r["id"] for r in results] == [f"s{i}" for i in range(9)]
     assert [len(x) for x in batches] == [1, 4, 2, 1, 1]  # half of 8, half of 4, half of 2, the last
     assert [i for x in batches for i in x] == [f"s{i}" for i in range(9)]
