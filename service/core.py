@@ -207,8 +207,12 @@ class ScoringCore:
 
     def prepare_wire(self, raw: bytes, start: int = 0,
                      length: int | None = None) -> tuple[Segment, int] | None:
-        """Segment message bytes -> (ValidatedSegment, agents) read straight from the bytes, or None:
-        then decode them and call `prepare_message`, which answers (or names the error)."""
+        """Segment message bytes raw[start:start + length] -> (ValidatedSegment, agents) read
+        straight from the bytes, or None: then decode them and call `prepare_message`, which
+        answers (or names the error). A buffer over max_payload_bytes is always left to that path,
+        which refuses it."""
+        if len(raw) > self.cfg.max_payload_bytes:
+            return None
         seg = self.validator.from_wire(raw, start, length)
         return None if seg is None else (seg, seg.num_agents)
 

@@ -118,10 +118,7 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         """Every segment of ScoreRequest bytes validated straight from the bytes (service.wire_read),
         or None when any one is not: the caller then parses the request with protobuf, so that
         answers and errors are the message path's."""
-        cfg = self.core.cfg
-        if len(raw) > cfg.max_payload_bytes:
-            return None
-        spans = wire_read.split_request(raw, cfg.max_segments_per_request)
+        spans = wire_read.split_request(raw, self.core.cfg.max_segments_per_request)
         if not spans:
             return None
         prepared = []
@@ -188,7 +185,7 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
         for anything wrong with it."""
         segment_id = ""
         try:
-            prepared = self.core.prepare_wire(raw) if len(raw) <= self.core.cfg.max_payload_bytes else None
+            prepared = self.core.prepare_wire(raw)
             if prepared is not None:
                 segment_id = prepared[0].id
             else:  # through protobuf (see _prepare_request_bytes)
