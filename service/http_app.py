@@ -281,7 +281,7 @@ class _RequestContext:
     scope's "state" dict."""
 
     def __init__(
-        self, app: Any, metrics: Metrics, api_keys: list[bytes], score: Callable[[Request], Any] | None = None
+        self, app: Any, metrics: Metrics, api_keys: list[bytes], score: Callable[[Request], Any]
     ) -> None:
         self.app, self.metrics, self.api_keys, self.score = app, metrics, api_keys, score
 
@@ -317,7 +317,7 @@ class _RequestContext:
             ):
                 state["error"] = "missing or unknown API key"
                 await _unauthenticated(rid)(scope, receive, send_with_id)
-            elif self.score is not None and path == "/score" and scope["method"] == "POST":
+            elif path == "/score" and scope["method"] == "POST":
                 # the route's own handler, without the router, its exception and exit-stack
                 # middlewares and FastAPI's parameter solving (it takes the Request and answers
                 # every error itself): CPU per request on the loop the model thread's GIL shares
