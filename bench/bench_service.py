@@ -149,10 +149,11 @@ class Server:
         return self
 
     def cpu_seconds(self) -> float:
-        """utime + stime of the serving processes (all their threads), seconds."""
+        """utime + stime of the serving processes and their children (a --model-process worker's
+        model process), all their threads, seconds."""
         total = 0.0
         tick = os.sysconf("SC_CLK_TCK")
-        for pid in self.pids:
+        for pid in _with_descendants(self.pids):
             try:
                 fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
             except OSError:
@@ -191,6 +192,25 @@ class Server:
         except subprocess.TimeoutExpired:
             self.proc.kill()
         Path(self.log.name).unlink(missing_ok=True)
+
+
+def _with_descendants(pids: list[int]) -> list[int]:
+    """`pids` and every live process below them (/proc/<pid>/task/<tid>/children: a child belongs
+    to the thread that started it)."""
+    out, todo = [], list(pids)
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        try:
+            tasks = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        for tid in tasks:
+            try:
+                todo += [int(c) for c in Path(f"/proc/{pid}/task/{tid}/children").read_text().split()]
+            except OSError:
+                continue
+    return out
 
 
 class RawHttpConnection:
@@ -671,6 +691,9 @@ def main() -> None:
     ap.add_argument("--max-batch-segments", type=int, default=64)
     ap.add_argument("--max-queue-delay-ms", type=float, default=2.0)
     ap.add_argument("--workers-concurrency", type=int, default=32, help="clients of the 1 vs 2 workers runs")
+    ap.add_argument("--server-args", default="",
+                    help="more flags for every server started, space-separated (e.g. "
+                         "--server-args=--model-process)")
     ap.add_argument("--skip", default="", help="leave out (comma list): batching-off, half-load, workers")
     ap.add_argument("--map-source", choices=("inline", "map_id"), default="inline",
                     help="segments carry their (prepared) map polylines inline, or name the recording's "
@@ -702,13 +725,15 @@ def main() -> None:
         f"model {model.name}, {len(segments)} real segments from {Path(args.recording).name} "
         f"(agents per segment: median {statistics.median(agents)}, max {max(agents)}), "
         f"cpu cores {os.cpu_count()}, load average at start {os.getloadavg()[0]:.1f}; closed loops from "
-        f"{generator}; maps {'by map_id' if maps_dir else 'inline'}",
+        f"{generator}; maps {'by map_id' if maps_dir else 'inline'}; more server flags: "
+        f"{args.server_args or 'none'}",
         flush=True,
     )
     buckets = server_buckets(args.max_batch_segments)
     on = ["--max-batch-segments", str(args.max_batch_segments)]
-    on += ["--max-queue-delay-ms", str(args.max_queue_delay_ms)]
-    settings = {"on": on, "off": ["--max-batch-segments", "1", "--max-queue-delay-ms", "0"]}
+    on += ["--max-queue-delay-ms", str(args.max_queue_delay_ms), *args.server_args.split()]
+    off = ["--max-batch-segments", "1", "--max-queue-delay-ms", "0", *args.server_args.split()]
+    settings = {"on": on, "off": off}
     if maps_dir is not None:
         on += ["--maps", str(maps_dir)]
         settings["off"] += ["--maps", str(maps_dir)]
