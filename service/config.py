@@ -56,6 +56,11 @@ class ServiceConfig:
         False, "take about half of a backlog that queued while the model was busy (double buffering; "
         "off: all of it, within the batch limits)"
     )
+    model_process: bool = _knob(
+        False, "run the model (features, onnxruntime, decoding) in a child process of each worker, off "
+        "the event loop's GIL: one worker then uses two cores (on a machine with one core per worker, "
+        "leave it off)"
+    )
     max_queue_segments: int = _knob(1024, "bounded queue: segments waiting beyond this are refused (503)")
     default_deadline_ms: float = _knob(
         30000.0, "ms a request may wait in the queue when it names no deadline"

@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -122,7 +123,10 @@ class ScoringCore:
         runtime: ModelRuntime,
         metrics: Metrics,
         maps: dict[str, MapIndex] | None = None,
+        scorer: Callable[[Sequence[Segment], int], list[Any]] | None = None,
     ) -> None:
+        """`scorer(segments, top_k)`: what the model thread calls per batch (default
+        `runtime.score`; `--model-process`: service.model_process.ModelProcess.score)."""
         self.cfg = cfg
         self.runtime = runtime
         self.metrics = metrics
@@ -142,8 +146,9 @@ class ScoringCore:
         self.schemas: Schemas = build_schemas(self.limits)
         self.validator = FastValidator(self.limits, self.maps, fc.map_radius_m)
         self.top_k = cfg.top_k
-        self.batcher = Batcher(
-            lambda segs: runtime.score(segs, self.top_k),
+        self.scorer = scorer
+        self.batcher = Batcher(  # the scorer looked up per batch (a test may replace runtime.score)
+            lambda segs: (self.scorer or self.runtime.score)(segs, self.top_k),
             BatchPolicy(
                 cfg.max_batch_segments,
                 cfg.max_batch_agents,

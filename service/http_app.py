@@ -73,7 +73,8 @@ _OIP_TYPES = {"float": "FP32", "double": "FP64", "bool": "BOOL", "int64": "INT64
 
 
 def _tensor_metadata(t: Any) -> dict[str, Any]:
-    """An onnxruntime NodeArg -> Open Inference Protocol tensor metadata (-1 = variable size)."""
+    """An onnxruntime NodeArg or service.runtime.TensorSpec -> Open Inference Protocol tensor
+    metadata (-1 = variable size)."""
     kind = t.type.removeprefix("tensor(").removesuffix(")")
     return {
         "name": t.name,
@@ -521,8 +522,8 @@ def _add_inference_protocol_routes(app: FastAPI, core: ScoringCore) -> None:
                 "name": runtime.name,
                 "versions": [runtime.version],
                 "platform": "onnxruntime_onnx",
-                "inputs": [_tensor_metadata(t) for t in runtime.session.get_inputs()],
-                "outputs": [_tensor_metadata(t) for t in runtime.session.get_outputs()],
+                "inputs": [_tensor_metadata(t) for t in runtime.tensors["inputs"]],
+                "outputs": [_tensor_metadata(t) for t in runtime.tensors["outputs"]],
             }
         )
 

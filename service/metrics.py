@@ -100,6 +100,12 @@ class Metrics:
             ["kind"],
             registry=r,
         )
+        self.model_process_restarts = Counter(
+            "riskscreen_model_process_restarts",
+            "Times a model process (--model-process) died or hung and was started again (its batch "
+            "was answered with an error)",
+            registry=r,
+        )
         self.queue_depth = Gauge(
             "riskscreen_queue_depth", "Segments waiting in the queue (unit: segments)", registry=r,
             multiprocess_mode="livesum",

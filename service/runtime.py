@@ -122,6 +122,15 @@ def dummy_features(cfg: FeatureConfig, b: int, n: int, m: int) -> dict[str, np.n
     }
 
 
+@dataclasses.dataclass(frozen=True)
+class TensorSpec:
+    """A model input or output as onnxruntime describes it (kept after the session is released)."""
+
+    name: str
+    type: str  # onnxruntime's form, e.g. "tensor(float)"
+    shape: list[Any]  # ints, or names / None for variable sizes
+
+
 class ModelRuntime:
     """One onnxruntime session over one model file, plus what the service needs to know about it."""
 
@@ -160,6 +169,10 @@ class ModelRuntime:
                 f"({list(FEATURE_NAMES)} -> {list(OUTPUT_NAMES)})"
             )
         self.output_names = [n for n in OUTPUT_NAMES if n in outputs]
+        self.tensors = {
+            kind: [TensorSpec(t.name, t.type, list(t.shape)) for t in args]
+            for kind, args in (("inputs", self.session.get_inputs()), ("outputs", self.session.get_outputs()))
+        }
         self.metadata = model.metadata
         self.feature_config = model.feature_config
         self.version = model.version
@@ -190,7 +203,14 @@ class ModelRuntime:
             "buckets": dataclasses.asdict(self.buckets),
         }
 
+    def release_session(self) -> None:
+        """Drop the onnxruntime session (`--model-process`: the child process holds the one this
+        worker runs; this one only checked the file and read its metadata)."""
+        self.session = None
+
     def run(self, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if self.session is None:
+            raise RuntimeError("this ModelRuntime released its session (the model runs in a model process)")
         if not self.io_binding:
             values = self.session.run(self.output_names, {n: features[n] for n in FEATURE_NAMES})
             return dict(zip(self.output_names, values, strict=True))

@@ -66,14 +66,37 @@ def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
     return sock
 
 
-def _warm_up(runtime: Any) -> None:
-    """Every shape bucket and compiled loop once before ready: the model's, the gRPC reader's and
-    the JSON body scan's."""
+def _warm_up(runtime: Any, model_process: Any, warm: bool) -> None:
+    """Before ready: start the model process if there is one (it opens and warms its own
+    session), and with `warm` run every shape bucket and compiled loop once: the model's (here
+    when there is no model process), the gRPC reader's and the JSON body scan's."""
     from service import json_scan, wire_read
 
-    runtime.warm_up()
-    wire_read.warm_up()
-    json_scan.warm_up()
+    if model_process is not None:
+        model_process.start()
+        runtime.num_modes = model_process.num_modes
+    elif warm:
+        runtime.warm_up()
+    if warm:
+        wire_read.warm_up()
+        json_scan.warm_up()
+
+
+def runtime_options(cfg: ServiceConfig) -> dict[str, Any]:
+    """service.runtime.ModelRuntime's arguments for this configuration (the server's and its model
+    process's)."""
+    return {
+        "path": cfg.model,
+        "providers": cfg.providers,
+        "intra_op_threads": cfg.intra_op_threads or default_intra_op_threads(1),
+        "intra_op_spinning": cfg.intra_op_spinning,
+        "io_binding": cfg.io_binding,
+        "max_batch_segments": cfg.max_batch_segments,
+        "batch_buckets": cfg.batch_buckets,
+        "agent_buckets": cfg.agent_buckets,
+        "polyline_buckets": cfg.polyline_buckets,
+        "max_agents": cfg.max_agents_per_segment,
+    }
 
 
 def freeze_startup_heap() -> None:
@@ -101,25 +124,20 @@ async def serve(
     from service.core import ScoringCore, load_maps
     from service.grpc_server import create_grpc_server, set_serving
     from service.http_app import create_app
+    from service.model_process import ModelProcess
     from service.runtime import ModelRuntime
 
     loop = asyncio.get_running_loop()
     metrics = Metrics()
-    runtime = ModelRuntime(
-        cfg.model,
-        providers=cfg.providers,
-        intra_op_threads=cfg.intra_op_threads or default_intra_op_threads(1),
-        intra_op_spinning=cfg.intra_op_spinning,
-        io_binding=cfg.io_binding,
-        max_batch_segments=cfg.max_batch_segments,
-        batch_buckets=cfg.batch_buckets,
-        agent_buckets=cfg.agent_buckets,
-        polyline_buckets=cfg.polyline_buckets,
-        max_agents=cfg.max_agents_per_segment,
-    )
+    runtime = ModelRuntime(**runtime_options(cfg))  # checks the file and reads its metadata
+    model_process = None
+    if cfg.model_process:  # the child holds this worker's one session
+        model_process = ModelProcess(runtime_options(cfg), warm=cfg.warmup,
+                                     on_restart=metrics.model_process_restarts.inc)
+        runtime.release_session()
     maps = load_maps(cfg.maps)
     metrics.model_info.labels(runtime.name, runtime.version, runtime.sha256, runtime.provider).set(1)
-    core = ScoringCore(cfg, runtime, metrics, maps)
+    core = ScoringCore(cfg, runtime, metrics, maps, scorer=model_process and model_process.score)
     from service.sink import open_sink
 
     core.sink = open_sink(cfg, metrics, runtime)  # None without --sink
@@ -172,8 +190,8 @@ async def serve(
 
     with metrics.timing_gc():  # riskscreen_gc_pause_seconds, while this server runs
         try:
-            if cfg.warmup and not stop.is_set():
-                warm = loop.run_in_executor(None, _warm_up, runtime)
+            if (cfg.warmup or model_process is not None) and not stop.is_set():
+                warm = loop.run_in_executor(None, _warm_up, runtime, model_process, cfg.warmup)
                 await asyncio.wait({warm, loop.create_task(stop.wait())}, return_when=asyncio.FIRST_COMPLETED)
                 if warm.done():
                     warm.result()
@@ -186,6 +204,8 @@ async def serve(
             await stop.wait()
         finally:
             await _drain(cfg, core, http, http_task, grpc_server, health_servicer)
+            if model_process is not None:  # nothing is queued now: the child may go
+                await loop.run_in_executor(None, model_process.close)
             done.set()
 
 
