@@ -200,7 +200,8 @@ async def serve(
                 core.ready = True
                 metrics.ready.set(1)
                 await set_serving(health_servicer, True)
-                log_event("ready", provider=runtime.provider, modes=runtime.num_modes, **ident)
+                extra = {} if model_process is None else {"model_process_pid": model_process.pid}
+                log_event("ready", provider=runtime.provider, modes=runtime.num_modes, **extra, **ident)
             await stop.wait()
         finally:
             await _drain(cfg, core, http, http_task, grpc_server, health_servicer)
