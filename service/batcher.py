@@ -26,6 +26,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -112,8 +113,11 @@ class Batcher:
     Threads: `submit`, `result`, `close` and `drained` run on the event loop; batch collection,
     the model call and the batch's bookkeeping run on the model thread, which takes its next batch
     as soon as the last one ends instead of waiting for the event loop to hand it over (on a
-    loaded event loop that hand-over cost milliseconds per batch). Queued jobs, job states and
-    the counters are shared under one lock; futures are resolved on the event loop only."""
+    loaded event loop that hand-over cost milliseconds per batch). A two-stage scorer (one whose
+    call returns a callable: `--model-process`) has its second stage run on a finisher thread,
+    so that batch N is decoded while batch N + 1 computes; at most one second stage waits for
+    it. Queued jobs, job states and the counters are shared under one lock; futures are resolved
+    on the event loop only."""
 
     def __init__(self, compute: ComputeFn, policy: BatchPolicy, metrics: Metrics) -> None:
         self._compute = compute
@@ -131,7 +135,9 @@ class Batcher:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._finished: asyncio.Future | None = None  # resolved when the model thread has ended
-        self._computing: list[Job] = []
+        self._computing: list[Job] = []  # taken off the queue, not answered yet (up to two batches)
+        self._handoff: queue.Queue = queue.Queue(maxsize=1)  # second stages waiting (two-stage scorers)
+        self._finisher: threading.Thread | None = None
         self.batches_run = 0
         self.segments_computed = 0
         self.wait_estimate = WaitEstimate()
@@ -356,7 +362,7 @@ class Batcher:
                         if batch is None:
                             return
                         live = self._begin_batch(batch)
-                        self._computing = live
+                        self._computing = self._computing + live
                 except Exception:  # noqa: BLE001 - a bug here must not stop the model; the jobs
                     # it held are answered DeadlineExceeded when their deadlines pass (result())
                     log.exception("the batcher failed to collect a batch")
@@ -365,20 +371,53 @@ class Batcher:
                 if live:
                     self._compute_batch(live)
         finally:
+            if self._finisher is not None:  # its last second stages answered before the end is posted
+                self._handoff.put(None)
+                self._finisher.join()
             self._post(_resolve, self._finished)
 
     def _compute_batch(self, live: list[Job]) -> None:
         t0 = time.perf_counter()
         try:
             results = self._compute([job.segment for job in live])
-            if len(results) != len(live):
-                raise RuntimeError(f"model returned {len(results)} results for {len(live)} segments")
-            error = None
+            if callable(results):  # a two-stage scorer: the second stage runs on the finisher thread
+                self._hand_over(live, results, t0)
+                return
+            error = self._check(live, results)
         except Exception:  # noqa: BLE001 - every job must still get an answer
             log.exception("model call failed for a batch of %d segments", len(live))
             results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
+        self._complete(live, results, error, t0)
+
+    @staticmethod
+    def _check(live: list[Job], results: Sequence[Any]) -> None:
+        if len(results) != len(live):
+            raise RuntimeError(f"model returned {len(results)} results for {len(live)} segments")
+
+    def _hand_over(self, live: list[Job], finish: Callable[[], Sequence[Any]], t0: float) -> None:
+        """(model thread) Queue a batch's second stage for the finisher thread (at most one waits:
+        the model thread then blocks, so the first stage never runs far ahead of the second)."""
+        if self._finisher is None:
+            self._finisher = threading.Thread(target=self._finish_stages, name="riskscreen-finish",
+                                              daemon=True)
+            self._finisher.start()
+        self._handoff.put((live, finish, t0))
+
+    def _finish_stages(self) -> None:
+        """The finisher thread: second stages, in order, until the model thread sends None."""
+        while (item := self._handoff.get()) is not None:
+            live, finish, t0 = item
+            try:
+                results = finish()
+                error = self._check(live, results)
+            except Exception:  # noqa: BLE001 - every job must still get an answer
+                log.exception("model call failed for a batch of %d segments", len(live))
+                results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
+            self._complete(live, results, error, t0)
+
+    def _complete(self, live: list[Job], results: Sequence[Any], error: Exception | None, t0: float) -> None:
         with self._lock:
-            compute_s = self._end_compute(t0)
+            compute_s = self._end_compute(live, t0)
             try:
                 self._record_batch(live, compute_s)
             except Exception:  # noqa: BLE001 - the answers below must still be posted
@@ -405,11 +444,13 @@ class Batcher:
             self.metrics.queue_seconds.observe(job.queue_s)
         return live
 
-    def _end_compute(self, t0: float) -> float:
-        """(lock held) Seconds the model call started at `t0` took; the model is idle again from now on."""
+    def _end_compute(self, live: list[Job], t0: float) -> float:
+        """(lock held) Seconds the model call of `live` started at `t0` took; its jobs are no
+        longer computing."""
         self._last_done = time.perf_counter()
         compute_s = self._last_done - t0
-        self._computing = []
+        done = {id(job) for job in live}
+        self._computing = [job for job in self._computing if id(job) not in done]
         return compute_s
 
     def _record_batch(self, live: list[Job], compute_s: float) -> None:

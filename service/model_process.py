@@ -1,17 +1,20 @@
-"""`--model-process`: the model (features, onnxruntime, decoding) in a child process of its own.
+"""`--model-process`: feature building and onnxruntime in a child process of each worker.
 
 Why: in one server process the event loop (parsing, validation, answers) and the model thread's
 Python work (feature building and decoding) take turns on one GIL, so a worker used about one of
 the machine's cores however many it had, and both threads paid for the hand-overs
-(docs/SERVICE.md, "Seventh pass"). With the model in a child, the server's model thread only
-sends each batch over a pipe and waits for the answer with the GIL released: the child computes
-at the in-process pipeline's pace while the event loop works on another core.
+(docs/SERVICE.md, "Seventh pass"). With a model process, the worker's model thread sends each
+batch over a pipe and waits with the GIL released while the child builds the features and runs
+onnxruntime; the outputs come back and are decoded on the batcher's finisher thread in the
+worker while the child already computes the next batch. So the work of a batch is split over
+two processes and two stages: the child (features, onnxruntime) and the worker (event loop and
+decoding) each take about half of it (per-thread CPU in the docs).
 
 What crosses the pipe: the batch's validated segments with their arrays packed (a segment's map
 polylines as one points array, so that pickling does not walk dozens of small objects: 0.06 ms
-to pack the bench's median segment, 64 polylines, where pickling it whole took 0.28), and the
-decoded results back, pickled (0.09 + 0.05 ms). The hop costs the most at one client (a batch of
-one still wakes two processes): docs/SERVICE.md, "Seventh pass", has both sides.
+to pack the bench's median segment, 64 polylines, where pickling it whole took 0.28), and back
+the network's outputs (the real segments' rows) and the SceneFrames decoding needs, without the
+segments the worker already has.
 
 A child that raises answers the batch with its error and lives on; a child that dies or stops
 answering fails the batch it held (ComputeFailed for its segments, never a hang) and is started
@@ -26,7 +29,7 @@ import pickle
 import signal
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -46,7 +49,7 @@ class ModelProcessError(RuntimeError):
     """The model process raised, died, or did not answer in time (the message says which)."""
 
 
-def pack_segments(segments: Sequence[Segment], top_k: int) -> bytes:
+def pack_segments(segments: Sequence[Segment]) -> bytes:
     """The batch as bytes for the pipe: per segment its fields and arrays, its polylines as a type
     list, a points-per-polyline array and one concatenated (P, 2) points array."""
     rows = []
@@ -58,24 +61,34 @@ def pack_segments(segments: Sequence[Segment], top_k: int) -> bytes:
             isinstance(s, ValidatedSegment), s.id, s.dt, s.agent_ids, s.agent_types,
             *(getattr(s, name) for name in _SEGMENT_ARRAYS), [p.type for p in lines], sizes, points,
         ))
-    return pickle.dumps((top_k, rows), protocol=_PICKLE)
+    return pickle.dumps(rows, protocol=_PICKLE)
 
 
-def unpack_segments(data: bytes) -> tuple[int, list[Segment]]:
-    """`pack_segments`' bytes -> (top_k, the segments), each of its original class (a
-    ValidatedSegment stays one, so build_features does not validate it again)."""
-    top_k, rows = pickle.loads(data)
+def unpack_segments(data: bytes) -> list[Segment]:
+    """`pack_segments`' bytes -> the segments, each of its original class (a ValidatedSegment
+    stays one, so build_features does not validate it again)."""
+    rows = pickle.loads(data)
     out: list[Segment] = []
     for validated, seg_id, dt, ids, types, *arrays, line_types, sizes, points in rows:
         pieces = np.split(points, np.cumsum(sizes)[:-1]) if len(sizes) else []
         kind = ValidatedSegment if validated else Segment
         lines = [Polyline(t, p) for t, p in zip(line_types, pieces, strict=True)]
         out.append(kind(seg_id, dt, ids, types, *arrays, polylines=lines))
-    return top_k, out
+    return out
+
+
+def _forward_reply(runtime: Any, segments: list[Segment]) -> tuple[str, list[Any], dict[str, np.ndarray]]:
+    """ModelRuntime.forward; a frame's segment left out when it is the one the worker sent (it
+    has it), so that only the frames' small arrays and the outputs cross back."""
+    frames, outputs = runtime.forward(segments)
+    for f, s in zip(frames, segments, strict=True):
+        if f.segment is s:
+            f.segment = None
+    return ("ok", frames, outputs)
 
 
 def _child_main(conn: Any, runtime_options: dict[str, Any], warm: bool) -> None:
-    """The model process: open the session, warm it, then score batches until the pipe closes."""
+    """The model process: open the session, warm it, then run batches until the pipe closes."""
     # Ctrl-C in a terminal reaches the whole process group: stopping is the server's to decide
     # (it drains, then closes the pipe, and this loop ends)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -95,16 +108,15 @@ def _child_main(conn: Any, runtime_options: dict[str, Any], warm: bool) -> None:
         except (EOFError, OSError):
             return  # the server closed its end: it is stopping
         try:
-            top_k, segments = unpack_segments(data)
-            reply = ("ok", runtime.score(segments, top_k))
+            reply = _forward_reply(runtime, unpack_segments(data))
         except Exception as exc:  # noqa: BLE001 - the batch fails, the process serves on
             reply = ("error", f"{type(exc).__name__}: {exc}")
         conn.send_bytes(pickle.dumps(reply, protocol=_PICKLE))
 
 
 class ModelProcess:
-    """The server's handle on its model process: `start` (blocking), `score` (the batcher's model
-    thread, one call at a time), `close`. `score` restarts a child that died before it sends."""
+    """The worker's handle on its model process: `start` (blocking), `forward` (the batcher's
+    model thread, one call at a time; it restarts a child that died before it sends), `close`."""
 
     def __init__(
         self,
@@ -156,25 +168,42 @@ class ModelProcess:
             raise ModelProcessError(f"the model process failed to start: {value}")
         self.num_modes = value
 
-    def score(self, segments: Sequence[Segment], top_k: int) -> list[Any]:
-        """(model thread) The batch's results, as ModelRuntime.score returns them."""
+    def scorer(self, runtime: Any) -> Callable[[Sequence[Segment], int], Callable[[], list[Any]]]:
+        """The batcher's two-stage scorer: `forward` in the child (model thread), then
+        `runtime.decode` (the worker's ModelRuntime, its session released) on the finisher thread."""
+
+        def score(segments: Sequence[Segment], top_k: int) -> Callable[[], list[Any]]:
+            frames, outputs = self.forward(segments)
+            return lambda: runtime.decode(frames, outputs, top_k)
+
+        return score
+
+    def forward(self, segments: Sequence[Segment]) -> tuple[list[Any], dict[str, np.ndarray]]:
+        """(model thread) ModelRuntime.forward of the batch in the child: its SceneFrames (each
+        with its segment again) and the outputs of its segments' rows."""
+        _, frames, outputs = self._call(pack_segments(segments))
+        for f, s in zip(frames, segments, strict=True):
+            if f.segment is None:
+                f.segment = s
+        return frames, outputs
+
+    def _call(self, data: bytes) -> tuple[Any, ...]:
         with self._lock:
             if self._proc is None or not self._proc.is_alive():
                 self._restart()
             conn = self._conn
-            data = pack_segments(segments, top_k)
             try:
                 conn.send_bytes(data)
                 if not conn.poll(self.reply_timeout_s):
                     raise ModelProcessError(f"no answer from the model process in {self.reply_timeout_s:g} s")
-                kind, value = pickle.loads(conn.recv_bytes())
+                reply = pickle.loads(conn.recv_bytes())
             except (EOFError, OSError, ModelProcessError) as exc:
                 code = self._stop_child()
                 what = str(exc) if isinstance(exc, ModelProcessError) else f"it exited (code {code})"
                 raise ModelProcessError(f"the model process failed during a batch: {what}") from None
-        if kind != "ok":
-            raise ModelProcessError(f"the model process raised: {value}")
-        return value
+        if reply[0] == "error":
+            raise ModelProcessError(f"the model process raised: {reply[1]}")
+        return reply
 
     def _restart(self) -> None:
         code = None if self._proc is None else self._proc.exitcode

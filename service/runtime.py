@@ -227,9 +227,7 @@ class ModelRuntime:
         feature builder's map loops and the decoder's track and pair loops; returns how many shapes."""
         shapes = self.buckets.all_shapes()
         t0 = time.perf_counter()
-        compile_map_kernels()
-        compile_future_kernels()
-        compile_pair_kernels()
+        compile_loops()
         for b, n, m in shapes:
             out = self.run(dummy_features(self.feature_config, b, n, m))
             self.num_modes = int(out["mode_logits"].shape[1])
@@ -242,6 +240,11 @@ class ModelRuntime:
 
     def score(self, segments: Sequence[Segment], top_k: int) -> list[dict[str, Any]]:
         """Segments (already validated) -> decode_outputs results, padded to the bucket shapes."""
+        return self.decode(*self.forward(segments), top_k)
+
+    def forward(self, segments: Sequence[Segment]) -> tuple[list[Any], dict[str, np.ndarray]]:
+        """Features and onnxruntime: the batch's SceneFrames and its outputs (rows of the real
+        segments only), what `decode` takes."""
         batch, frames = build_features(segments, self.feature_config)
         b = pick_bucket(len(segments), self.buckets.batch)
         n = pick_bucket(batch["agent_mask"].shape[1], self.buckets.agents)
@@ -251,17 +254,25 @@ class ModelRuntime:
             f.padded_agents, f.padded_polylines = n, m
         self.num_modes = int(out["mode_logits"].shape[1])
         k = len(segments)
-        results = decode_outputs(
-            frames,
-            {name: value[:k] for name, value in out.items()},
-            top_k=top_k,
-            cfg=self.feature_config,
-            combiner=self.combiner,
-        )
+        return frames, {name: value[:k] for name, value in out.items()}
+
+    def decode(self, frames: list[Any], outputs: dict[str, np.ndarray], top_k: int) -> list[dict[str, Any]]:
+        """`forward`'s frames and outputs -> one result per segment (NonFiniteOutput for a segment
+        the network answered with NaN / inf)."""
+        cfg = self.feature_config
+        results = decode_outputs(frames, outputs, top_k=top_k, cfg=cfg, combiner=self.combiner)
         return [
             r if _all_finite(r) else NonFiniteOutput(f"the model produced non-finite outputs for {r['id']!r}")
             for r in results
         ]
+
+
+def compile_loops() -> None:
+    """Compile the feature builder's map loops and the decoder's track and pair loops (a worker
+    with a model process decodes, its child builds features: each compiles them once)."""
+    compile_map_kernels()
+    compile_future_kernels()
+    compile_pair_kernels()
 
 
 class NonFiniteOutput(ValueError):

@@ -69,12 +69,16 @@ def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
 def _warm_up(runtime: Any, model_process: Any, warm: bool) -> None:
     """Before ready: start the model process if there is one (it opens and warms its own
     session), and with `warm` run every shape bucket and compiled loop once: the model's (here
-    when there is no model process), the gRPC reader's and the JSON body scan's."""
+    the decoder's alone when there is a model process), the gRPC reader's and the JSON body
+    scan's."""
     from service import json_scan, wire_read
+    from service.runtime import compile_loops
 
     if model_process is not None:
         model_process.start()
         runtime.num_modes = model_process.num_modes
+        if warm:
+            compile_loops()  # this worker decodes what its model process computes
     elif warm:
         runtime.warm_up()
     if warm:
@@ -137,7 +141,8 @@ async def serve(
         runtime.release_session()
     maps = load_maps(cfg.maps)
     metrics.model_info.labels(runtime.name, runtime.version, runtime.sha256, runtime.provider).set(1)
-    core = ScoringCore(cfg, runtime, metrics, maps, scorer=model_process and model_process.score)
+    scorer = None if model_process is None else model_process.scorer(runtime)
+    core = ScoringCore(cfg, runtime, metrics, maps, scorer=scorer)
     from service.sink import open_sink
 
     core.sink = open_sink(cfg, metrics, runtime)  # None without --sink

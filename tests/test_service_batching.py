@@ -280,3 +280,72 @@ def test_a_batch_whose_bookkeeping_fails_is_still_answered():
         return results
 
     assert [r["id"] for r in asyncio.run(main())] == ["s0", "s1"]
+
+
+# --- two-stage scorers (--model-process): the second stage on the finisher thread ---------------
+
+
+def _two_stage(first, second):
+    """A scorer whose call runs `first(segments)` and returns the second stage, `second(segments)`."""
+
+    def score(segments):
+        first(segments)
+        return lambda: second(segments)
+
+    return score
+
+
+def test_a_batchs_second_stage_overlaps_the_next_batchs_first():
+    """Batch 1's second stage waits until batch 2's first stage has begun: only a batcher that
+    runs the stages of consecutive batches at once answers (a serial one would wait forever)."""
+    import threading
+
+    second_began = threading.Event()
+    first_stages: list[list[str]] = []
+
+    def first(segs):
+        first_stages.append([s.id for s in segs])
+        if len(first_stages) == 2:
+            second_began.set()
+
+    def second(segs):
+        if segs[0].id == "s0" and not second_began.wait(5):
+            raise RuntimeError("the next batch's first stage never ran during this second stage")
+        return [{"id": s.id} for s in segs]
+
+    async def main():
+        b = Batcher(_two_stage(first, second), BatchPolicy(1, 1024, 0.0, 100), Metrics())
+        b.start()
+        jobs = b.submit([(_Seg(0), 1), (_Seg(1), 1)], time.perf_counter() + 30)
+        results = await asyncio.gather(*(b.result(j) for j in jobs))
+        b.close()
+        assert await b.drained(5)
+        return results
+
+    assert [r["id"] for r in asyncio.run(main())] == ["s0", "s1"]
+    assert first_stages == [["s0"], ["s1"]]
+
+
+def test_a_failing_second_stage_fails_its_batch_only_and_the_drain_waits_for_the_last():
+    from service.errors import ComputeFailed
+
+    def second(segs):
+        time.sleep(0.05)
+        if segs[0].id == "s1":
+            raise RuntimeError("decoding failed")
+        return [{"id": s.id} for s in segs]
+
+    async def main():
+        b = Batcher(_two_stage(lambda segs: None, second), BatchPolicy(1, 1024, 0.0, 100), Metrics())
+        b.start()
+        jobs = b.submit([(_Seg(i), 1) for i in range(4)], time.perf_counter() + 30)
+        b.close()  # closed at once: what was accepted is still answered, second stages included
+        outcomes = await asyncio.gather(*(b.result(j) for j in jobs), return_exceptions=True)
+        assert await b.drained(5)
+        return outcomes, b
+
+    outcomes, b = asyncio.run(main())
+    assert [o["id"] if isinstance(o, dict) else type(o).__name__ for o in outcomes] == [
+        "s0", "ComputeFailed", "s2", "s3"]
+    assert isinstance(outcomes[1], ComputeFailed) and b.depth == 0 and not b._computing
+    assert b.batches_run == 4 and b._finisher is not None and not b._finisher.is_alive()

@@ -1,9 +1,9 @@
-"""`--model-process`: the model in a child process (service.model_process).
+"""`--model-process`: features and onnxruntime in a child process (service.model_process).
 
-The batch codec against the segments it packs; the child's answers against ModelRuntime.score in
-this process (the same code on the same batches: equal bit for bit); a child that raises, dies or
-hangs (its batch fails with an error, the next one is served by a new child); and a real server
-on loopback with the option on, against one without it."""
+The batch codec against the segments it packs; the child's forward pass, decoded here, against
+ModelRuntime.score in this process (the same code on the same batches: equal bit for bit); a
+child that raises, dies or hangs (its batch fails with an error, the next one is served by a new
+child); and a real server on loopback with the option on, against one without it."""
 
 from __future__ import annotations
 
@@ -116,14 +116,13 @@ def test_packed_segments_come_back_equal_and_of_their_class(seed):
     rng = np.random.default_rng(100 + seed)
     segments.append(random_segment(rng, "plain", 3, 4))  # not validated: stays a plain Segment
     segments.append(validate_segment(random_segment(rng, "no-map", 2, 0), CFG))
-    top_k, back = unpack_segments(pack_segments(segments, top_k=3))
-    assert top_k == 3
+    back = unpack_segments(pack_segments(segments))
     for a, b in zip(back, segments, strict=True):
         assert_same_segment(a, b)
 
 
 def test_an_empty_batch_packs():
-    assert unpack_segments(pack_segments([], top_k=1)) == (1, [])
+    assert unpack_segments(pack_segments([])) == []
 
 
 # --- the model process against the model in this process ----------------------------------------
@@ -144,9 +143,20 @@ def model_process(runtime_options):
 
 def test_the_child_scores_as_the_model_in_this_process(model_process, runtime_options):
     runtime = ModelRuntime(**runtime_options)
+    decoder = ModelRuntime(**runtime_options)
+    decoder.release_session()  # as the server's: metadata only
+    score = model_process.scorer(decoder)
     for seed, size in ((1, 1), (2, 3), (3, 8)):
         segments = batch(seed, size)
-        assert_same_results(model_process.score(segments, 2), runtime.score(segments, 2))
+        finish = score(segments, 2)  # the child's stage ran; decoding is left
+        assert callable(finish)
+        assert_same_results(finish(), runtime.score(segments, 2))
+    frames, _ = model_process.forward(segments)
+    assert all(f.segment is s for f, s in zip(frames, segments, strict=True))  # not copies
+
+
+def score_now(mp, segments, runtime):
+    return mp.scorer(runtime)(segments, 2)()
 
 
 def test_a_batch_the_child_cannot_score_fails_and_the_child_serves_on(model_process):
@@ -154,8 +164,8 @@ def test_a_batch_the_child_cannot_score_fails_and_the_child_serves_on(model_proc
     broken = dataclasses.replace(good, agent_ids=good.agent_ids[:-1] + ["x", "y"])  # rows != ids
     pid = model_process.pid
     with pytest.raises(ModelProcessError, match="the model process raised: ValueError: "):
-        model_process.score([broken], 2)
-    assert len(model_process.score(batch(4, 2), 2)) == 2
+        model_process.forward([broken])
+    assert len(model_process.forward(batch(4, 2))[0]) == 2
     assert model_process.pid == pid and model_process.restarts == 0
 
 
@@ -165,12 +175,13 @@ def test_a_killed_child_is_started_again_before_the_next_batch(runtime_options):
     mp.start()
     try:
         first = mp.pid
-        want = mp.score(batch(5, 2), 2)
+        runtime = ModelRuntime(**runtime_options)
+        want = score_now(mp, batch(5, 2), runtime)
         os.kill(first, signal.SIGKILL)
         deadline = time.monotonic() + 10
         while mp._proc.is_alive() and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert_same_results(mp.score(batch(5, 2), 2), want)
+        assert_same_results(score_now(mp, batch(5, 2), runtime), want)
         assert mp.pid != first and mp.restarts == 1 and restarts == [1]
     finally:
         mp.close()
@@ -185,11 +196,11 @@ def test_a_hung_child_fails_its_batch_in_time_and_is_replaced(runtime_options):
         os.kill(hung, signal.SIGSTOP)
         t0 = time.monotonic()
         with pytest.raises(ModelProcessError, match="no answer from the model process in 1 s"):
-            mp.score(batch(6, 1), 2)
+            mp.forward(batch(6, 1))
         assert time.monotonic() - t0 < 15  # the wait, then the stopped child is killed
         with pytest.raises(ProcessLookupError):
             os.kill(hung, 0)
-        assert len(mp.score(batch(6, 1), 2)) == 1 and mp.restarts == 1
+        assert len(mp.forward(batch(6, 1))[0]) == 1 and mp.restarts == 1
     finally:
         mp.close()
 
