@@ -114,10 +114,10 @@ class Batcher:
     the model call and the batch's bookkeeping run on the model thread, which takes its next batch
     as soon as the last one ends instead of waiting for the event loop to hand it over (on a
     loaded event loop that hand-over cost milliseconds per batch). A two-stage scorer (one whose
-    call returns a callable: `--model-process`) has its second stage run on a finisher thread,
-    so that batch N is decoded while batch N + 1 computes; at most one second stage waits for
-    it. Queued jobs, job states and the counters are shared under one lock; futures are resolved
-    on the event loop only."""
+    call returns a callable: `--model-process`) has its second stage run on a finisher thread
+    when more work is queued, so that batch N is decoded while batch N + 1 computes (at most one
+    second stage waits for it), and on the model thread when nothing is. Queued jobs, job states
+    and the counters are shared under one lock; futures are resolved on the event loop only."""
 
     def __init__(self, compute: ComputeFn, policy: BatchPolicy, metrics: Metrics) -> None:
         self._compute = compute
@@ -380,9 +380,11 @@ class Batcher:
         t0 = time.perf_counter()
         try:
             results = self._compute([job.segment for job in live])
-            if callable(results):  # a two-stage scorer: the second stage runs on the finisher thread
-                self._hand_over(live, results, t0)
+            if callable(results) and self._depth > 0:  # a two-stage scorer with work waiting: the
+                self._hand_over(live, results, t0)  # finisher decodes while the next batch computes
                 return
+            if callable(results):  # nothing to overlap with: no thread hop
+                results = results()
             error = self._check(live, results)
         except Exception:  # noqa: BLE001 - every job must still get an answer
             log.exception("model call failed for a batch of %d segments", len(live))

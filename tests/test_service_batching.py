@@ -349,3 +349,27 @@ def test_a_failing_second_stage_fails_its_batch_only_and_the_drain_waits_for_the
         "s0", "ComputeFailed", "s2", "s3"]
     assert isinstance(outcomes[1], ComputeFailed) and b.depth == 0 and not b._computing
     assert b.batches_run == 4 and b._finisher is not None and not b._finisher.is_alive()
+
+
+def test_a_lone_batchs_second_stage_runs_on_the_model_thread():
+    """Nothing queued behind it: no overlap to win, so no hop to the finisher thread."""
+    import threading
+
+    seen: list[str] = []
+
+    def second(segs):
+        seen.append(threading.current_thread().name)
+        return [{"id": s.id} for s in segs]
+
+    async def main():
+        b = Batcher(_two_stage(lambda segs: None, second), BatchPolicy(4, 1024, 0.0, 100), Metrics())
+        b.start()
+        for i in range(3):  # one at a time, each answered before the next is sent
+            (job,) = b.submit([(_Seg(i), 1)], time.perf_counter() + 30)
+            assert (await b.result(job))["id"] == f"s{i}"
+        b.close()
+        assert await b.drained(5)
+        return b
+
+    b = asyncio.run(main())
+    assert seen == ["riskscreen-model"] * 3 and b._finisher is None
