@@ -135,7 +135,7 @@ class Batcher:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._finished: asyncio.Future | None = None  # resolved when the model thread has ended
-        self._computing: list[Job] = []  # taken off the queue, not answered yet (up to two batches)
+        self._computing: list[Job] = []  # taken off the queue, not answered yet (up to three batches)
         self._handoff: queue.Queue = queue.Queue(maxsize=1)  # second stages waiting (two-stage scorers)
         self._finisher: threading.Thread | None = None
         self.batches_run = 0
@@ -381,45 +381,51 @@ class Batcher:
         try:
             results = self._compute([job.segment for job in live])
             if callable(results) and self._depth > 0:  # a two-stage scorer with work waiting: the
-                self._hand_over(live, results, t0)  # finisher decodes while the next batch computes
-                return
+                self._hand_over(live, results, time.perf_counter() - t0)  # finisher decodes while
+                return  # the next batch computes
             if callable(results):  # nothing to overlap with: no thread hop
                 results = results()
             error = self._check(live, results)
         except Exception:  # noqa: BLE001 - every job must still get an answer
             log.exception("model call failed for a batch of %d segments", len(live))
             results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
-        self._complete(live, results, error, t0)
+        self._complete(live, results, error, time.perf_counter() - t0)
 
     @staticmethod
     def _check(live: list[Job], results: Sequence[Any]) -> None:
         if len(results) != len(live):
             raise RuntimeError(f"model returned {len(results)} results for {len(live)} segments")
 
-    def _hand_over(self, live: list[Job], finish: Callable[[], Sequence[Any]], t0: float) -> None:
-        """(model thread) Queue a batch's second stage for the finisher thread (at most one waits:
-        the model thread then blocks, so the first stage never runs far ahead of the second)."""
+    def _hand_over(self, live: list[Job], finish: Callable[[], Sequence[Any]], first_s: float) -> None:
+        """(model thread) Queue a batch's second stage for the finisher thread. One may wait there
+        while another runs; the model thread then blocks, so at most three batches are past
+        their collection (one decoding, one waiting, one whose first stage is done)."""
         if self._finisher is None:
-            self._finisher = threading.Thread(target=self._finish_stages, name="riskscreen-finish",
-                                              daemon=True)
-            self._finisher.start()
-        self._handoff.put((live, finish, t0))
+            finisher = threading.Thread(target=self._finish_stages, name="riskscreen-finish", daemon=True)
+            finisher.start()
+            self._finisher = finisher
+        self._handoff.put((live, finish, first_s))
 
     def _finish_stages(self) -> None:
         """The finisher thread: second stages, in order, until the model thread sends None."""
         while (item := self._handoff.get()) is not None:
-            live, finish, t0 = item
+            live, finish, first_s = item
+            t1 = time.perf_counter()
             try:
                 results = finish()
                 error = self._check(live, results)
             except Exception:  # noqa: BLE001 - every job must still get an answer
                 log.exception("model call failed for a batch of %d segments", len(live))
                 results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
-            self._complete(live, results, error, t0)
+            try:  # the batch's time: both stages, not its wait between them
+                self._complete(live, results, error, first_s + time.perf_counter() - t1)
+            except Exception:  # noqa: BLE001 - this thread must live on, or the model thread blocks
+                log.exception("answering a batch of %d segments failed", len(live))
 
-    def _complete(self, live: list[Job], results: Sequence[Any], error: Exception | None, t0: float) -> None:
+    def _complete(self, live: list[Job], results: Sequence[Any], error: Exception | None,
+                  compute_s: float) -> None:
         with self._lock:
-            compute_s = self._end_compute(live, t0)
+            self._end_compute(live)
             try:
                 self._record_batch(live, compute_s)
             except Exception:  # noqa: BLE001 - the answers below must still be posted
@@ -446,14 +452,11 @@ class Batcher:
             self.metrics.queue_seconds.observe(job.queue_s)
         return live
 
-    def _end_compute(self, live: list[Job], t0: float) -> float:
-        """(lock held) Seconds the model call of `live` started at `t0` took; its jobs are no
-        longer computing."""
+    def _end_compute(self, live: list[Job]) -> None:
+        """(lock held) The jobs of `live` are no longer computing; the model finished a batch now."""
         self._last_done = time.perf_counter()
-        compute_s = self._last_done - t0
         done = {id(job) for job in live}
         self._computing = [job for job in self._computing if id(job) not in done]
-        return compute_s
 
     def _record_batch(self, live: list[Job], compute_s: float) -> None:
         """(lock held) Counters, the wait estimate and the batch metrics (real and padded agent rows)."""

@@ -87,11 +87,26 @@ def _forward_reply(runtime: Any, segments: list[Segment]) -> tuple[str, list[Any
     return ("ok", frames, outputs)
 
 
+def _die_with_worker() -> None:
+    """(Linux) SIGKILL this process when the worker thread that started it ends, even by SIGKILL,
+    so that a hung model process is never left behind (a model process that is not hung exits
+    on its own when the pipe closes)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _child_main(conn: Any, runtime_options: dict[str, Any], warm: bool) -> None:
     """The model process: open the session, warm it, then run batches until the pipe closes."""
-    # Ctrl-C in a terminal reaches the whole process group: stopping is the server's to decide
-    # (it drains, then closes the pipe, and this loop ends)
+    # Ctrl-C in a terminal, or a process manager's SIGTERM to the whole group, reaches this
+    # process too: stopping is the worker's to decide (it drains, then closes the pipe, and this
+    # loop ends); if the worker dies without closing it, the kernel kills this process
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _die_with_worker()
     from service.runtime import ModelRuntime
 
     try:
@@ -108,10 +123,13 @@ def _child_main(conn: Any, runtime_options: dict[str, Any], warm: bool) -> None:
         except (EOFError, OSError):
             return  # the server closed its end: it is stopping
         try:
-            reply = _forward_reply(runtime, unpack_segments(data))
+            reply = pickle.dumps(_forward_reply(runtime, unpack_segments(data)), protocol=_PICKLE)
         except Exception as exc:  # noqa: BLE001 - the batch fails, the process serves on
-            reply = ("error", f"{type(exc).__name__}: {exc}")
-        conn.send_bytes(pickle.dumps(reply, protocol=_PICKLE))
+            reply = pickle.dumps(("error", f"{type(exc).__name__}: {exc}"), protocol=_PICKLE)
+        try:
+            conn.send_bytes(reply)
+        except (EOFError, OSError):
+            return  # the worker went away while this batch ran
 
 
 class ModelProcess:
@@ -136,7 +154,8 @@ class ModelProcess:
         self._ctx = multiprocessing.get_context("spawn")  # never fork a process with gRPC's threads
         self._proc: Any = None
         self._conn: Any = None
-        self._lock = threading.Lock()  # start / close from the loop's executor vs the model thread
+        self._lock = threading.Lock()  # start and batches (executor, model thread); not close()
+        self._closed = False
 
     def start(self, timeout_s: float = START_TIMEOUT_S) -> None:
         """Spawn the child and wait until it is ready; ModelProcessError if it failed to start."""
@@ -144,14 +163,21 @@ class ModelProcess:
             self._start(timeout_s)
 
     def _start(self, timeout_s: float) -> None:
+        if self._closed:
+            raise ModelProcessError("the model process was closed (the server is stopping)")
         self._stop_child()
         conn, child_end = self._ctx.Pipe()
         proc = self._ctx.Process(
             target=_child_main, args=(child_end, self.runtime_options, self.warm),
             name="riskscreen-model", daemon=True,
         )
-        proc.start()
-        child_end.close()
+        try:
+            proc.start()
+        except BaseException:
+            conn.close()
+            raise
+        finally:
+            child_end.close()
         self._proc, self._conn, self.pid = proc, conn, proc.pid
         try:
             if not conn.poll(timeout_s):
@@ -166,6 +192,9 @@ class ModelProcess:
         if kind != "ready":
             self._stop_child()
             raise ModelProcessError(f"the model process failed to start: {value}")
+        if self._closed:  # closed while it started: close() could not reach this child
+            self._stop_child()
+            raise ModelProcessError("the model process was closed (the server is stopping)")
         self.num_modes = value
 
     def scorer(self, runtime: Any) -> Callable[[Sequence[Segment], int], Callable[[], list[Any]]]:
@@ -189,6 +218,8 @@ class ModelProcess:
 
     def _call(self, data: bytes) -> tuple[Any, ...]:
         with self._lock:
+            if self._closed:
+                raise ModelProcessError("the model process was closed (the server is stopping)")
             if self._proc is None or not self._proc.is_alive():
                 self._restart()
             conn = self._conn
@@ -216,9 +247,18 @@ class ModelProcess:
             self.on_restart()
 
     def close(self) -> None:
-        """Close the pipe (the child's loop ends) and wait for the child; kill it if it lingers."""
-        with self._lock:
-            self._stop_child()
+        """Close the pipe (the child's loop ends) and wait for the child; kill it if it lingers.
+        Does not wait for a batch or a start in progress (the drain is over when this is called):
+        the child is killed and the waiting call fails; no child is started afterwards."""
+        self._closed = True
+        proc = self._proc
+        if self._lock.acquire(timeout=STOP_TIMEOUT_S):
+            try:
+                self._stop_child()
+            finally:
+                self._lock.release()
+        elif proc is not None:  # a batch or a start holds the lock: end its child under it
+            proc.kill()
 
     def _stop_child(self) -> int | None:
         proc, conn = self._proc, self._conn

@@ -263,3 +263,39 @@ def _is_running(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_close_does_not_wait_for_a_hung_batch_and_starts_no_child_after(runtime_options):
+    import threading
+
+    mp = ModelProcess(runtime_options, warm=False)  # the default reply timeout: 120 s
+    mp.start()
+    hung = mp.pid
+    os.kill(hung, signal.SIGSTOP)
+    failed: list[BaseException] = []
+
+    def batch_call():
+        try:
+            mp.forward(batch(8, 1))
+        except ModelProcessError as exc:
+            failed.append(exc)
+
+    caller = threading.Thread(target=batch_call)
+    caller.start()
+    time.sleep(0.3)  # the batch is waiting for the stopped child
+    t0 = time.monotonic()
+    mp.close()
+    caller.join(20)
+    assert time.monotonic() - t0 < 15 and not caller.is_alive() and failed
+    assert not _is_running(hung)
+    with pytest.raises(ModelProcessError, match="closed"):
+        mp.forward(batch(8, 1))
+    assert mp._proc is None and mp.restarts == 0
+
+
+def test_the_child_ignores_sigterm_and_sigint_and_ends_when_the_pipe_closes(model_process):
+    pid = model_process.pid
+    os.kill(pid, signal.SIGTERM)
+    os.kill(pid, signal.SIGINT)
+    time.sleep(0.3)
+    assert len(model_process.forward(batch(9, 2))[0]) == 2 and model_process.pid == pid
