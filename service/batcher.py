@@ -378,23 +378,32 @@ class Batcher:
 
     def _compute_batch(self, live: list[Job]) -> None:
         t0 = time.perf_counter()
+        stage = None
         try:
-            results = self._compute([job.segment for job in live])
-            if callable(results) and self._depth > 0:  # a two-stage scorer with work waiting: the
-                self._hand_over(live, results, time.perf_counter() - t0)  # finisher decodes while
-                return  # the next batch computes
-            if callable(results):  # nothing to overlap with: no thread hop
-                results = results()
-            error = self._check(live, results)
-        except Exception:  # noqa: BLE001 - every job must still get an answer
+            stage = self._compute([job.segment for job in live])
+        except Exception:  # noqa: BLE001 - answered below, like a failing second stage
             log.exception("model call failed for a batch of %d segments", len(live))
-            results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
+        if callable(stage) and self._depth > 0:  # a two-stage scorer with work waiting: the
+            self._hand_over(live, stage, time.perf_counter() - t0)  # finisher decodes while the
+            return  # next batch computes
+        results, error = self._outcome(live, stage)  # a second stage with nothing to overlap: here
         self._complete(live, results, error, time.perf_counter() - t0)
 
     @staticmethod
-    def _check(live: list[Job], results: Sequence[Any]) -> None:
-        if len(results) != len(live):
-            raise RuntimeError(f"model returned {len(results)} results for {len(live)} segments")
+    def _outcome(live: list[Job], stage: Any) -> tuple[Sequence[Any], Exception | None]:
+        """(results, error) of a batch from what its scorer returned: the results, a second
+        stage to run (a callable), or None when the call raised (already logged)."""
+        failed = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
+        if stage is None:
+            return failed
+        try:
+            results = stage() if callable(stage) else stage
+            if len(results) != len(live):
+                raise RuntimeError(f"model returned {len(results)} results for {len(live)} segments")
+        except Exception:  # noqa: BLE001 - every job must still get an answer
+            log.exception("model call failed for a batch of %d segments", len(live))
+            return failed
+        return results, None
 
     def _hand_over(self, live: list[Job], finish: Callable[[], Sequence[Any]], first_s: float) -> None:
         """(model thread) Queue a batch's second stage for the finisher thread. One may wait there
@@ -411,12 +420,7 @@ class Batcher:
         while (item := self._handoff.get()) is not None:
             live, finish, first_s = item
             t1 = time.perf_counter()
-            try:
-                results = finish()
-                error = self._check(live, results)
-            except Exception:  # noqa: BLE001 - every job must still get an answer
-                log.exception("model call failed for a batch of %d segments", len(live))
-                results, error = [None] * len(live), ComputeFailed("scoring failed (the model call raised)")
+            results, error = self._outcome(live, finish)
             try:  # the batch's time: both stages, not its wait between them
                 self._complete(live, results, error, first_s + time.perf_counter() - t1)
             except Exception:  # noqa: BLE001 - this thread must live on, or the model thread blocks
