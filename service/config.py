@@ -57,9 +57,9 @@ class ServiceConfig:
         "off: all of it, within the batch limits)"
     )
     model_process: bool = _knob(
-        False, "run the model (features, onnxruntime, decoding) in a child process of each worker, off "
-        "the event loop's GIL: one worker then uses two cores (on a machine with one core per worker, "
-        "leave it off)"
+        False, "build features and run onnxruntime in a child process of each worker, off the event "
+        "loop's GIL, decoding in the worker meanwhile: one worker then uses two cores (on a machine "
+        "with one core per worker, leave it off)"
     )
     max_queue_segments: int = _knob(1024, "bounded queue: segments waiting beyond this are refused (503)")
     default_deadline_ms: float = _knob(

@@ -123,10 +123,11 @@ class ScoringCore:
         runtime: ModelRuntime,
         metrics: Metrics,
         maps: dict[str, MapIndex] | None = None,
-        scorer: Callable[[Sequence[Segment], int], list[Any]] | None = None,
+        scorer: Callable[[Sequence[Segment], int], Any] | None = None,
     ) -> None:
-        """`scorer(segments, top_k)`: what the model thread calls per batch (default
-        `runtime.score`; `--model-process`: service.model_process.ModelProcess.score)."""
+        """`scorer(segments, top_k)`: what the model thread calls per batch, returning the results
+        or a second stage (service.batcher); default `runtime.score`, with `--model-process`
+        service.model_process.ModelProcess.scorer's."""
         self.cfg = cfg
         self.runtime = runtime
         self.metrics = metrics

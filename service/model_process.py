@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from model.features import Polyline, Segment, ValidatedSegment
+from service.workers import die_with_parent
 
 log = logging.getLogger("riskscreen.service")
 
@@ -47,6 +48,9 @@ _PICKLE = pickle.HIGHEST_PROTOCOL
 
 class ModelProcessError(RuntimeError):
     """The model process raised, died, or did not answer in time (the message says which)."""
+
+
+CLOSED = "the model process was closed (the server is stopping)"
 
 
 def pack_segments(segments: Sequence[Segment]) -> bytes:
@@ -87,18 +91,6 @@ def _forward_reply(runtime: Any, segments: list[Segment]) -> tuple[str, list[Any
     return ("ok", frames, outputs)
 
 
-def _die_with_worker() -> None:
-    """(Linux) SIGKILL this process when the worker thread that started it ends, even by SIGKILL,
-    so that a hung model process is never left behind (a model process that is not hung exits
-    on its own when the pipe closes)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
 def _child_main(conn: Any, runtime_options: dict[str, Any], warm: bool) -> None:
     """The model process: open the session, warm it, then run batches until the pipe closes."""
     # Ctrl-C in a terminal, or a process manager's SIGTERM to the whole group, reaches this
@@ -106,7 +98,7 @@ def _child_main(conn: Any, runtime_options: dict[str, Any], warm: bool) -> None:
     # loop ends); if the worker dies without closing it, the kernel kills this process
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    _die_with_worker()
+    die_with_parent(signal.SIGKILL)  # a hung model process is never left behind
     from service.runtime import ModelRuntime
 
     try:
@@ -164,7 +156,7 @@ class ModelProcess:
 
     def _start(self, timeout_s: float) -> None:
         if self._closed:
-            raise ModelProcessError("the model process was closed (the server is stopping)")
+            raise ModelProcessError(CLOSED)
         self._stop_child()
         conn, child_end = self._ctx.Pipe()
         proc = self._ctx.Process(
@@ -194,7 +186,7 @@ class ModelProcess:
             raise ModelProcessError(f"the model process failed to start: {value}")
         if self._closed:  # closed while it started: close() could not reach this child
             self._stop_child()
-            raise ModelProcessError("the model process was closed (the server is stopping)")
+            raise ModelProcessError(CLOSED)
         self.num_modes = value
 
     def scorer(self, runtime: Any) -> Callable[[Sequence[Segment], int], Callable[[], list[Any]]]:
@@ -219,7 +211,7 @@ class ModelProcess:
     def _call(self, data: bytes) -> tuple[Any, ...]:
         with self._lock:
             if self._closed:
-                raise ModelProcessError("the model process was closed (the server is stopping)")
+                raise ModelProcessError(CLOSED)
             if self._proc is None or not self._proc.is_alive():
                 self._restart()
             conn = self._conn

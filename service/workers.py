@@ -62,14 +62,16 @@ def _accepts(host: str, port: int) -> bool:
         return False
 
 
-def _die_with_parent() -> None:
-    """In the worker before exec (Linux): SIGTERM when the supervisor dies, even by SIGKILL."""
+def die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """(Linux) Have the kernel send `sig` to this process when the thread that started it ends,
+    even by SIGKILL: a worker (before exec) when its supervisor dies, a model process when its
+    worker does."""
     try:
         import ctypes
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        ctypes.CDLL(None, use_errno=True).prctl(1, sig)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
-        pass  # not Linux: a killed supervisor leaves its workers to the process manager
+        pass  # not Linux: what is left behind is the process manager's to stop
 
 
 def config_to_env(cfg: ServiceConfig) -> str:
@@ -108,7 +110,7 @@ def supervise(cfg: ServiceConfig) -> int:
         for i in range(n):
             worker_env = dict(env, **{INDEX_ENV: str(i)})
             command = [sys.executable, "-m", "service.workers"]
-            procs.append(subprocess.Popen(command, env=worker_env, preexec_fn=_die_with_parent))
+            procs.append(subprocess.Popen(command, env=worker_env, preexec_fn=die_with_parent))
         log_event(
             "supervisor",
             workers=n,
