@@ -151,15 +151,8 @@ class Server:
     def cpu_seconds(self) -> float:
         """utime + stime of the serving processes and their children (a --model-process worker's
         model process), all their threads, seconds."""
-        total = 0.0
         tick = os.sysconf("SC_CLK_TCK")
-        for pid in _with_descendants(self.pids):
-            try:
-                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            total += (int(fields[11]) + int(fields[12])) / tick
-        return total
+        return sum(cpu_ticks(f"/proc/{pid}/stat")[1] for pid in with_descendants(self.pids)) / tick
 
     def stats(self) -> dict[str, float]:
         """Counters of the server's /metrics (summed over workers): batch sizes, agent rows."""
@@ -194,7 +187,19 @@ class Server:
         Path(self.log.name).unlink(missing_ok=True)
 
 
-def _with_descendants(pids: list[int]) -> list[int]:
+def cpu_ticks(stat_path: str) -> tuple[str, int]:
+    """(comm, utime + stime in clock ticks) from a /proc stat file of a process or a thread;
+    ("", 0) once it is gone."""
+    try:
+        stat = Path(stat_path).read_text()
+    except OSError:
+        return "", 0
+    comm, rest = stat.split("(", 1)[1].rsplit(")", 1)
+    fields = rest.split()
+    return comm, int(fields[11]) + int(fields[12])
+
+
+def with_descendants(pids: list[int]) -> list[int]:
     """`pids` and every live process below them (/proc/<pid>/task/<tid>/children: a child belongs
     to the thread that started it)."""
     out, todo = [], list(pids)

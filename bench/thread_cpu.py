@@ -34,19 +34,15 @@ def thread_ticks(pids: list[int]) -> dict[tuple[int, int], tuple[str, int]]:
     """(pid, tid) -> (comm, utime + stime in clock ticks) of every thread of `pids` and of their
     descendants."""
     out = {}
-    for pid in bench_service._with_descendants(pids):
+    for pid in bench_service.with_descendants(pids):
         try:
             tids = os.listdir(f"/proc/{pid}/task")
         except OSError:
             continue
         for tid in tids:
-            try:
-                stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
-            except OSError:
-                continue
-            comm = stat.split("(", 1)[1].rsplit(")", 1)[0]
-            fields = stat.rsplit(")", 1)[1].split()
-            out[(pid, int(tid))] = (comm, int(fields[11]) + int(fields[12]))
+            comm, ticks = bench_service.cpu_ticks(f"/proc/{pid}/task/{tid}/stat")
+            if comm:
+                out[(pid, int(tid))] = (comm, ticks)
     return out
 
 
