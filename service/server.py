@@ -133,10 +133,11 @@ async def serve(
 
     loop = asyncio.get_running_loop()
     metrics = Metrics()
-    runtime = ModelRuntime(**runtime_options(cfg))  # checks the file and reads its metadata
+    options = runtime_options(cfg)
+    runtime = ModelRuntime(**options)  # checks the file and reads its metadata
     model_process = None
     if cfg.model_process:  # the child holds this worker's one session
-        model_process = ModelProcess(runtime_options(cfg), warm=cfg.warmup,
+        model_process = ModelProcess(options, warm=cfg.warmup,
                                      on_restart=metrics.model_process_restarts.inc)
         runtime.release_session()
     maps = load_maps(cfg.maps)
