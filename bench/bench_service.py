@@ -155,11 +155,12 @@ class Server:
         return sum(cpu_ticks(f"/proc/{pid}/stat")[1] for pid in with_descendants(self.pids)) / tick
 
     def stats(self) -> dict[str, float]:
-        """Counters of the server's /metrics (summed over workers): batch sizes, agent rows."""
+        """Counters of the server's /metrics (summed over workers): batch sizes, agent rows, and
+        with --model-process the batches decoded in the worker and in the child."""
         import httpx
 
         out = {"batch_sum": 0.0, "batch_count": 0.0, "rows_real": 0.0, "rows_padding": 0.0,
-               "failed_http": 0.0, "failed_grpc": 0.0}
+               "failed_http": 0.0, "failed_grpc": 0.0, "decoded_worker": 0.0, "decoded_child": 0.0}
         for line in httpx.get(f"http://127.0.0.1:{self.http_port}/metrics", timeout=10).text.splitlines():
             if line.startswith("riskscreen_requests_total{"):  # failed answers, per protocol
                 labels, value = line.rsplit(" ", 1)
@@ -176,6 +177,9 @@ class Server:
                 out["rows_real"] = float(line.split()[1])
             elif line.startswith('riskscreen_batch_agent_rows_total{kind="padding"}'):
                 out["rows_padding"] = float(line.split()[1])
+            for where in ("worker", "child"):
+                if line.startswith(f'riskscreen_model_process_decoded_batches_total{{where="{where}"}}'):
+                    out[f"decoded_{where}"] = float(line.split()[1])
         return out
 
     def stop(self) -> None:

@@ -66,9 +66,10 @@ def main() -> None:
     server = bench_service.Server(model, flags).wait_ready()
     try:
         load.run(args.protocol, server, min(args.clients, 4), 2)  # warm
-        before = thread_ticks(server.pids)
+        before, counted = thread_ticks(server.pids), server.stats()
         r = load.run(args.protocol, server, args.clients, args.seconds)
         after = thread_ticks(server.pids)
+        decoded = {k: v - counted[k] for k, v in server.stats().items() if k.startswith("decoded_")}
     finally:
         server.stop()
         load.close()
@@ -77,6 +78,9 @@ def main() -> None:
     print(f"model {model.name}, {args.protocol}, {args.clients} clients, {args.seconds:g} s, flags "
           f"{args.server_args or 'none'}: {r['throughput']:.1f} segments/s, mean batch "
           f"{r['mean_batch']:.1f}, server CPU {r['cpu_ms']:.2f} ms/segment")
+    if any(decoded.values()):  # --model-process: where its batches were decoded
+        print(f"batches decoded in the worker {decoded['decoded_worker']:.0f}, "
+              f"in the model process {decoded['decoded_child']:.0f}")
     print("| process | thread | comm | CPU ms/segment | share of the wall |")
     print("|---|---|---|---|---|")
     main_pid = server.pids[0]

@@ -106,6 +106,13 @@ class Metrics:
             "was answered with an error)",
             registry=r,
         )
+        self.model_process_decoded = Counter(
+            "riskscreen_model_process_decoded_batches",
+            "Batches a --model-process worker decoded, by where: in the worker (while the child "
+            "computes the next batch) or in the child (while the worker's decoding was behind)",
+            ["where"],
+            registry=r,
+        )
         self.queue_depth = Gauge(
             "riskscreen_queue_depth", "Segments waiting in the queue (unit: segments)", registry=r,
             multiprocess_mode="livesum",

@@ -10,6 +10,12 @@ worker while the child already computes the next batch. So the work of a batch i
 two processes and two stages: the child (features, onnxruntime) and the worker (event loop and
 decoding) each take about half of it (per-thread CPU in the docs).
 
+Where a batch is decoded is chosen per batch: when the worker's decoding falls behind (a batch's
+outputs come back while the batch before is still waiting for or in its decoding: an HTTP event
+loop heavy enough to leave the worker the busier process), the next batch is decoded in the child
+too and its results come back whole; once the worker keeps up, decoding returns to it. So neither
+process idles while the other has a queue, whichever protocol loads the worker.
+
 What crosses the pipe: the batch's validated segments with their arrays packed (a segment's map
 polylines as one points array, so that pickling does not walk dozens of small objects: 0.06 ms
 to pack the bench's median segment, 64 polylines, where pickling it whole took 0.28), and back
@@ -81,14 +87,25 @@ def unpack_segments(data: bytes) -> list[Segment]:
     return out
 
 
-def _forward_reply(runtime: Any, segments: list[Segment]) -> tuple[str, list[Any], dict[str, np.ndarray]]:
-    """ModelRuntime.forward; a frame's segment left out when it is the one the worker sent (it
-    has it), so that only the frames' small arrays and the outputs cross back."""
+def pack_request(segments: Sequence[Segment], decode_top_k: int | None) -> bytes:
+    """A batch for the child: its packed segments and whether the child decodes it too (the
+    top-k to decode with) or sends back the outputs for the worker to decode (None)."""
+    return pickle.dumps((decode_top_k, pack_segments(segments)), protocol=_PICKLE)
+
+
+def _reply(runtime: Any, data: bytes) -> tuple[Any, ...]:
+    """("decoded", results) when the worker asked for the whole batch; otherwise ("forward",
+    frames, outputs): ModelRuntime.forward, a frame's segment left out when it is the one the
+    worker sent (it has it), so that only the frames' small arrays and the outputs cross back."""
+    decode_top_k, packed = pickle.loads(data)
+    segments = unpack_segments(packed)
     frames, outputs = runtime.forward(segments)
+    if decode_top_k is not None:
+        return ("decoded", runtime.decode(frames, outputs, decode_top_k))
     for f, s in zip(frames, segments, strict=True):
         if f.segment is s:
             f.segment = None
-    return ("ok", frames, outputs)
+    return ("forward", frames, outputs)
 
 
 def _child_main(conn: Any, runtime_options: dict[str, Any], warm: bool) -> None:
@@ -115,7 +132,7 @@ def _child_main(conn: Any, runtime_options: dict[str, Any], warm: bool) -> None:
         except (EOFError, OSError):
             return  # the server closed its end: it is stopping
         try:
-            reply = pickle.dumps(_forward_reply(runtime, unpack_segments(data)), protocol=_PICKLE)
+            reply = pickle.dumps(_reply(runtime, data), protocol=_PICKLE)
         except Exception as exc:  # noqa: BLE001 - the batch fails, the process serves on
             reply = pickle.dumps(("error", f"{type(exc).__name__}: {exc}"), protocol=_PICKLE)
         try:
@@ -135,11 +152,13 @@ class ModelProcess:
         warm: bool = True,
         reply_timeout_s: float = REPLY_TIMEOUT_S,
         on_restart: Any = None,
+        on_decoded: Any = None,
     ) -> None:
         self.runtime_options = runtime_options
         self.warm = warm
         self.reply_timeout_s = reply_timeout_s
         self.on_restart = on_restart  # called after each restart (a metrics counter's inc)
+        self.on_decoded = on_decoded  # called with "child" or "worker" per batch the scorer decodes
         self.num_modes: int | None = None
         self.pid: int | None = None
         self.restarts = 0
@@ -148,6 +167,11 @@ class ModelProcess:
         self._conn: Any = None
         self._lock = threading.Lock()  # start and batches (executor, model thread); not close()
         self._closed = False
+        # decodings handed to the worker and finished there: each written by one thread only
+        # (the model thread, the finisher), so their difference needs no lock
+        self._decodes_handed = 0
+        self._decodes_done = 0
+        self._worker_behind = False  # decode the next batch in the child
 
     def start(self, timeout_s: float = START_TIMEOUT_S) -> None:
         """Spawn the child and wait until it is ready; ModelProcessError if it failed to start."""
@@ -189,24 +213,51 @@ class ModelProcess:
             raise ModelProcessError(CLOSED)
         self.num_modes = value
 
-    def scorer(self, runtime: Any) -> Callable[[Sequence[Segment], int], Callable[[], list[Any]]]:
-        """The batcher's two-stage scorer: `forward` in the child (model thread), then
-        `runtime.decode` (the worker's ModelRuntime, its session released) on the finisher thread."""
+    def scorer(self, runtime: Any) -> Callable[[Sequence[Segment], int], Any]:
+        """The batcher's scorer: per batch either two stages, `forward` in the child (model thread)
+        then `runtime.decode` (the worker's ModelRuntime, its session released) as the returned
+        callable (the finisher thread), or, while the worker's decoding is behind, the results
+        decoded in the child."""
 
-        def score(segments: Sequence[Segment], top_k: int) -> Callable[[], list[Any]]:
+        def score(segments: Sequence[Segment], top_k: int) -> Any:
+            if self._worker_behind:
+                results = self.decoded(segments, top_k)
+                self._worker_behind = self._decodes_handed > self._decodes_done
+                self._count("child")
+                return results
             frames, outputs = self.forward(segments)
-            return lambda: runtime.decode(frames, outputs, top_k)
+            # the batch before still waits for, or is in, its decoding while this one's child
+            # stage is already done: the worker is the slower side, so the child decodes next
+            self._worker_behind = self._decodes_handed > self._decodes_done
+            self._decodes_handed += 1
+            return lambda: self._decode_here(runtime, frames, outputs, top_k)
 
         return score
+
+    def _decode_here(self, runtime: Any, frames: list[Any], outputs: dict[str, np.ndarray],
+                     top_k: int) -> list[Any]:
+        try:
+            return runtime.decode(frames, outputs, top_k)
+        finally:
+            self._decodes_done += 1
+            self._count("worker")
+
+    def _count(self, where: str) -> None:
+        if self.on_decoded is not None:
+            self.on_decoded(where)
 
     def forward(self, segments: Sequence[Segment]) -> tuple[list[Any], dict[str, np.ndarray]]:
         """(model thread) ModelRuntime.forward of the batch in the child: its SceneFrames (each
         with its segment again) and the outputs of its segments' rows."""
-        _, frames, outputs = self._call(pack_segments(segments))
+        _, frames, outputs = self._call(pack_request(segments, None))
         for f, s in zip(frames, segments, strict=True):
             if f.segment is None:
                 f.segment = s
         return frames, outputs
+
+    def decoded(self, segments: Sequence[Segment], top_k: int) -> list[Any]:
+        """(model thread) ModelRuntime.score of the batch in the child: its results, decoded there."""
+        return self._call(pack_request(segments, top_k))[1]
 
     def _call(self, data: bytes) -> tuple[Any, ...]:
         with self._lock:

@@ -137,8 +137,10 @@ async def serve(
     runtime = ModelRuntime(**options)  # checks the file and reads its metadata
     model_process = None
     if cfg.model_process:  # the child holds this worker's one session
-        model_process = ModelProcess(options, warm=cfg.warmup,
-                                     on_restart=metrics.model_process_restarts.inc)
+        model_process = ModelProcess(
+            options, warm=cfg.warmup, on_restart=metrics.model_process_restarts.inc,
+            on_decoded=lambda where: metrics.model_process_decoded.labels(where=where).inc(),
+        )
         runtime.release_session()
     maps = load_maps(cfg.maps)
     metrics.model_info.labels(runtime.name, runtime.version, runtime.sha256, runtime.provider).set(1)

@@ -155,6 +155,46 @@ def test_the_child_scores_as_the_model_in_this_process(model_process, runtime_op
     assert all(f.segment is s for f, s in zip(frames, segments, strict=True))  # not copies
 
 
+def test_a_batch_decoded_in_the_child_is_the_model_in_this_process(model_process, runtime_options):
+    runtime = ModelRuntime(**runtime_options)
+    for seed, size in ((5, 1), (6, 4), (7, 8)):
+        segments = batch(seed, size)
+        assert_same_results(model_process.decoded(segments, 2), runtime.score(segments, 2))
+
+
+def test_the_child_decodes_while_the_worker_is_behind_and_stops_when_it_catches_up(runtime_options):
+    """Decodings the finisher has not finished when the next batch's outputs come back move the
+    batch after to the child; once the worker's decodings are done it decodes again."""
+    runtime = ModelRuntime(**runtime_options)
+    decoder = ModelRuntime(**runtime_options)
+    decoder.release_session()
+    where = []
+    mp = ModelProcess(runtime_options, warm=False, on_decoded=where.append)
+    mp.start()
+    try:
+        score = mp.scorer(decoder)
+        batches = [batch(20 + i, 2) for i in range(5)]
+        first = score(batches[0], 2)  # worker; nothing outstanding before it
+        second = score(batches[1], 2)  # worker; the first is still undecoded when it comes back
+        assert callable(first) and callable(second)
+        third = score(batches[2], 2)  # the worker is behind: decoded in the child, results whole
+        assert isinstance(third, list)
+        assert_same_results(third, runtime.score(batches[2], 2))
+        assert_same_results(first(), runtime.score(batches[0], 2))
+        fourth = score(batches[3], 2)  # the second still owed when the third came back: child
+        assert isinstance(fourth, list)
+        assert_same_results(fourth, runtime.score(batches[3], 2))
+        assert_same_results(second(), runtime.score(batches[1], 2))
+        fifth = score(batches[4], 2)  # the second was still owed when the fourth came back: child
+        assert isinstance(fifth, list)
+        sixth = score(batches[0], 2)  # nothing owed when the fifth came back: two stages again
+        assert callable(sixth)
+        assert_same_results(sixth(), runtime.score(batches[0], 2))
+        assert where == ["child", "worker", "child", "worker", "child", "worker"]
+    finally:
+        mp.close()
+
+
 def score_now(mp, segments, runtime):
     return mp.scorer(runtime)(segments, 2)()
 
@@ -218,6 +258,8 @@ def test_a_model_the_child_cannot_open_is_a_clear_start_error(tmp_path):
 
 
 def _children(pid: int) -> set[int]:
+    """The spawned processes (model processes) among `pid`'s children; not multiprocessing's
+    resource tracker, which the first spawn in a process starts too (when this test runs alone)."""
     out = set()
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
@@ -225,7 +267,15 @@ def _children(pid: int) -> set[int]:
                 out |= {int(c) for c in f.read().split()}
         except FileNotFoundError:  # a thread that ended meanwhile
             continue
-    return out
+    return {c for c in out if b"spawn_main" in _cmdline(c)}
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:
+        return b""
 
 
 def test_a_server_with_a_model_process_answers_as_one_without(model_path):
@@ -248,6 +298,9 @@ def test_a_server_with_a_model_process_answers_as_one_without(model_path):
             assert again["scenario_score"] == want[0]["scenario_score"]
             metrics = httpx.get(f"{handle.http_url}/metrics", timeout=10).text
             assert "riskscreen_model_process_restarts_total 1.0" in metrics
+            decoded = [float(line.split()[1]) for line in metrics.splitlines()
+                       if line.startswith("riskscreen_model_process_decoded_batches_total{")]
+            assert decoded and sum(decoded) >= 2  # both requests' batches, and the one after the kill
             model = httpx.get(f"{handle.http_url}/v2/models/test-model", timeout=10).json()
             assert [t["name"] for t in model["inputs"]][:2] == ["agent_hist", "agent_hist_mask"]
             kids = _children(os.getpid()) - before
