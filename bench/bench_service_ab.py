@@ -3,7 +3,7 @@ server CPU per segment under the same closed loops; prints figures, asserts noth
 
     git worktree add /tmp/rs-base <commit>
     python bench/bench_service_ab.py --reference-src /tmp/rs-base [--model M.onnx] [--clients 1,8]
-        [--also "--agent-buckets 8,16,32"] [--seconds 3] [--repeats 3]
+        [--also "--agent-buckets 8,16,32"] [--server-args=--model-process] [--seconds 3] [--repeats 3]
 
 Servers: the reference tree's `python -m service serve`, this checkout's, and optionally this
 checkout's with extra options (`--also`, to tell one change from another), all started at once
@@ -40,6 +40,9 @@ def main() -> None:
     ap.add_argument("--clients", default="1,8", help="closed-loop client counts")
     ap.add_argument("--protocols", default="grpc,http")
     ap.add_argument("--also", default="", help="a third server: this checkout with these serve options")
+    ap.add_argument("--server-args", default="",
+                    help="serve options of every server, the reference's too (e.g. --model-process, to "
+                    "compare two trees with an option on)")
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each run")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--load-generator", choices=("auto", "native", "python"), default="auto")
@@ -56,9 +59,10 @@ def main() -> None:
     model = Path(args.model) if args.model else bench_service.pick_tiny()
     segments = real_segments(Path(args.recording), args.segments)
     load = args.native = bench_service.native_load(args.load_generator, segments)
-    setups = {"reference": (args.reference_src, []), "this checkout": (HERE.parent, [])}
+    common = shlex.split(args.server_args)
+    setups = {"reference": (args.reference_src, common), "this checkout": (HERE.parent, common)}
     if args.also:
-        setups[f"this checkout {args.also}"] = (HERE.parent, shlex.split(args.also))
+        setups[f"this checkout {args.also}"] = (HERE.parent, common + shlex.split(args.also))
     servers = {name: bench_service.Server(model, extra, repo=tree) for name, (tree, extra) in setups.items()}
     bench_service.freeze_client_heap()
     clients = [int(c) for c in args.clients.split(",")]

@@ -64,6 +64,9 @@ class BatchPolicy:
     batch_sizes: tuple[int, ...] = ()  # allowed batch sizes (the runtime's buckets); () = any size
     agent_buckets: tuple[int, ...] = ()  # padded agent counts (the runtime's buckets); () = unpadded
     half_backlog: bool = False  # work that piled up while the model was busy: take about half
+    # a two-stage scorer: while no batch is in its second stage, leave about half of the queue for
+    # the next batch, whose first stage then overlaps this one's second
+    split_for_overlap: bool = False
 
     def bucket(self, agents: int) -> int:
         """The padded agent count of a segment with `agents` agents."""
@@ -338,7 +341,13 @@ class Batcher:
             if group is None:  # everything expired or was abandoned while waiting
                 return []
         take = min(len(group), self._cap(group))
-        if p.half_backlog and group[0].enqueued < self._last_done:
+        if p.split_for_overlap and not self._computing:
+            # nothing is being decoded: a batch of everything queued would leave the model process
+            # idle while it is decoded and answered, and its clients' next requests would all wait
+            # for it; half of it now lets the other half compute while this half is decoded
+            queued = sum(len(g) for g in self._groups.values())
+            take = min(take, max(1, math.ceil(queued / 2)))
+        elif p.half_backlog and group[0].enqueued < self._last_done:
             # a backlog that formed while the model was busy: leave about half of it queued, so the
             # next batch is ready when this one ends and the event loop answers this one's clients
             # (and reads their next requests) while the model computes, instead of in turn

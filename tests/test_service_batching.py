@@ -373,3 +373,38 @@ def test_a_lone_batchs_second_stage_runs_on_the_model_thread():
 
     b = asyncio.run(main())
     assert seen == ["riskscreen-model"] * 3 and b._finisher is None
+
+
+def _split_batches(split: bool, n: int) -> list[list[str]]:
+    """n segments queued at once in front of a two-stage scorer: the first stages' batches."""
+    firsts: list[list[str]] = []
+
+    def second(segs):
+        time.sleep(0.05)
+        return [{"id": s.id} for s in segs]
+
+    async def main():
+        score = _two_stage(lambda segs: firsts.append([s.id for s in segs]), second)
+        sizes = (1, 2, 4, 8, 16, 32, 64)
+        policy = BatchPolicy(64, 1024, 0.0, 100, batch_sizes=sizes, split_for_overlap=split)
+        b = Batcher(score, policy, Metrics())
+        b.start()
+        jobs = b.submit([(_Seg(i), 1) for i in range(n)], time.perf_counter() + 30)
+        results = await asyncio.gather(*(b.result(j) for j in jobs))
+        b.close()
+        assert await b.drained(5)
+        assert [r["id"] for r in results] == [f"s{i}" for i in range(n)]
+
+    asyncio.run(main())
+    return firsts
+
+
+def test_split_for_overlap_leaves_half_for_the_next_batch_while_nothing_is_decoded():
+    """Everything fitting one batch: half now, the rest while that half is decoded, not all at once
+    (which would leave the model process idle during the decoding)."""
+    assert [len(x) for x in _split_batches(True, 8)] == [4, 4]
+    assert [len(x) for x in _split_batches(True, 32)] == [16, 16]
+    assert [len(x) for x in _split_batches(True, 6)] == [2, 4]  # half is 3: cut to the bucket 2
+    assert [len(x) for x in _split_batches(True, 1)] == [1]
+    assert [len(x) for x in _split_batches(False, 8)] == [8]  # the option off: all of it
+    assert [i for x in _split_batches(True, 8) for i in x] == [f"s{i}" for i in range(8)]
