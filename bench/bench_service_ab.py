@@ -118,8 +118,8 @@ def print_table(runs, servers, protocols, clients) -> None:
         return statistics.median(r[key] for r in rs)
 
     print("\n| protocol | clients | server | segments/s | vs reference | server CPU ms/seg | vs reference "
-          "| p50 ms | padding |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| p50 ms | mean batch | padding |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for protocol in protocols:
         for c in clients:
             ref = runs[(protocol, c, "reference")]
@@ -128,7 +128,7 @@ def print_table(runs, servers, protocols, clients) -> None:
                 print(f"| {protocol} | {c} | {name} | {med(rs, 'throughput'):.1f} | "
                       f"{med(rs, 'throughput') / med(ref, 'throughput'):.2f} | {med(rs, 'cpu_ms'):.2f} | "
                       f"{med(rs, 'cpu_ms') / med(ref, 'cpu_ms'):.2f} | {med(rs, 'p50_ms'):.1f} | "
-                      f"{med(rs, 'padding'):.0f}% |")
+                      f"{med(rs, 'mean_batch'):.1f} | {med(rs, 'padding'):.0f}% |")
 
 
 if __name__ == "__main__":

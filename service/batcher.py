@@ -12,7 +12,10 @@ batch's first segment for more, but only while arrivals come faster than that (a
 gap between requests), so a lone client is never delayed. Work that queued while the model was
 busy is taken at once, all of it within those limits, or about half of it with half_backlog
 (the rest is the next batch; it paid while the event loop handed every batch over to the model,
-and lost once the model thread took its own). Padded rows are counted
+and lost once the model thread took its own). With a two-stage scorer and split_for_overlap, a
+batch collected while no batch is being decoded takes about half of what is queued when that is
+at least SPLIT_MIN_SEGMENTS, so that the rest computes while it is decoded (else, with every
+client in one batch, the two stages ran in turn). Padded rows are counted
 (`riskscreen_batch_agent_rows_total{kind}`) beside the real agents. Jobs whose deadline passed
 while queued are answered DeadlineExceeded without being computed. `close()` stops new work; the
 model thread still answers everything already queued.
@@ -77,6 +80,11 @@ class BatchPolicy:
         return next((b for b in self.batch_sizes if b >= segments), segments)
 
 
+# split_for_overlap leaves halves of at least this many segments: smaller batches cost more per
+# segment than the overlap wins (in-process pipeline, tiny network: 7.3 ms per segment alone,
+# 4.0 at batch 8, 3.8 at 32; `bench/tail_bound.py`), and below it a closed loop's clients already
+# spread over two batches in flight (mean batch 3.6-3.8 at 8 clients either way)
+SPLIT_MIN_SEGMENTS = 8
 GAP_SMOOTHING = 0.2  # weight of the newest gap in the estimate of the time between requests
 
 
@@ -341,12 +349,12 @@ class Batcher:
             if group is None:  # everything expired or was abandoned while waiting
                 return []
         take = min(len(group), self._cap(group))
-        if p.split_for_overlap and not self._computing:
+        queued = sum(len(g) for g in self._groups.values()) if p.split_for_overlap else 0
+        if queued >= 2 * SPLIT_MIN_SEGMENTS and not self._computing:
             # nothing is being decoded: a batch of everything queued would leave the model process
             # idle while it is decoded and answered, and its clients' next requests would all wait
             # for it; half of it now lets the other half compute while this half is decoded
-            queued = sum(len(g) for g in self._groups.values())
-            take = min(take, max(1, math.ceil(queued / 2)))
+            take = min(take, math.ceil(queued / 2))
         elif p.half_backlog and group[0].enqueued < self._last_done:
             # a backlog that formed while the model was busy: leave about half of it queued, so the
             # next batch is ready when this one ends and the event loop answers this one's clients

@@ -401,10 +401,15 @@ def _split_batches(split: bool, n: int) -> list[list[str]]:
 
 def test_split_for_overlap_leaves_half_for_the_next_batch_while_nothing_is_decoded():
     """Everything fitting one batch: half now, the rest while that half is decoded, not all at once
-    (which would leave the model process idle during the decoding)."""
-    assert [len(x) for x in _split_batches(True, 8)] == [4, 4]
+    (which would leave the model process idle during the decoding); never halves under
+    SPLIT_MIN_SEGMENTS, whose batches cost more per segment than the overlap wins."""
+    from service.batcher import SPLIT_MIN_SEGMENTS
+
+    assert SPLIT_MIN_SEGMENTS == 8
     assert [len(x) for x in _split_batches(True, 32)] == [16, 16]
-    assert [len(x) for x in _split_batches(True, 6)] == [2, 4]  # half is 3: cut to the bucket 2
-    assert [len(x) for x in _split_batches(True, 1)] == [1]
-    assert [len(x) for x in _split_batches(False, 8)] == [8]  # the option off: all of it
-    assert [i for x in _split_batches(True, 8) for i in x] == [f"s{i}" for i in range(8)]
+    assert [len(x) for x in _split_batches(True, 16)] == [8, 8]
+    assert [len(x) for x in _split_batches(True, 20)] == [8, 8, 4]  # half is 10: cut to the bucket 8
+    assert [len(x) for x in _split_batches(True, 15)] == [8, 4, 2, 1]  # under 16: as without the option
+    assert [len(x) for x in _split_batches(True, 8)] == [8]
+    assert [len(x) for x in _split_batches(False, 32)] == [32]  # the option off: all of it
+    assert [i for x in _split_batches(True, 32) for i in x] == [f"s{i}" for i in range(32)]
