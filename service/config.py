@@ -61,11 +61,11 @@ class ServiceConfig:
         "loop's GIL, decoding in the worker meanwhile (in the child too while the worker's decoding "
         "is behind): one worker then uses two cores (on a machine with one core per worker, leave it off)"
     )
-    split_for_overlap: bool = _knob(
-        True, "with --model-process: while no batch is being decoded, take at most about half of "
-        "what is queued, so that the rest computes while this batch is decoded (off: all of it, "
-        "within the batch limits, which leaves one of the two processes idle at a time when every "
-        "client fits in one batch)"
+    whole_batches: bool = _knob(
+        False, "with --model-process, take all that is queued in one batch (within the limits) even "
+        "while no batch is being decoded; off: halves of at least 8 segments then, so that one half "
+        "computes while the other is decoded (with every client in one batch the two processes ran "
+        "in turn)"
     )
     max_queue_segments: int = _knob(1024, "bounded queue: segments waiting beyond this are refused (503)")
     default_deadline_ms: float = _knob(

@@ -158,7 +158,7 @@ class ScoringCore:
                 batch_sizes=runtime.buckets.batch,
                 agent_buckets=runtime.buckets.agents,
                 half_backlog=cfg.half_backlog,
-                split_for_overlap=scorer is not None and cfg.split_for_overlap,
+                split_for_overlap=scorer is not None and not cfg.whole_batches,
             ),
             metrics,
         )
