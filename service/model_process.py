@@ -10,11 +10,11 @@ worker while the child already computes the next batch. So the work of a batch i
 two processes and two stages: the child (features, onnxruntime) and the worker (event loop and
 decoding) each take about half of it (per-thread CPU in the docs).
 
-Where a batch is decoded is chosen per batch: when the worker's decoding falls behind (a batch's
-outputs come back while the batch before is still waiting for or in its decoding: an HTTP event
-loop heavy enough to leave the worker the busier process), the next batch is decoded in the child
-too and its results come back whole; once the worker keeps up, decoding returns to it. So neither
-process idles while the other has a queue, whichever protocol loads the worker.
+A guard for decoding heavier than the child's stage: when a batch's outputs come back while the
+batch before is still waiting for or in its decoding, the next batch is decoded in the child too
+and its results come back whole; once the worker keeps up, decoding returns to it. In the bench's
+loads the worker kept up (2 of 145 batches went to the child at 64 HTTP clients, none at 8 or
+32); what kept both processes busy there was the batcher's split (`split_for_overlap`).
 
 What crosses the pipe: the batch's validated segments with their arrays packed (a segment's map
 polylines as one points array, so that pickling does not walk dozens of small objects: 0.06 ms
