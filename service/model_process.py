@@ -59,9 +59,11 @@ class ModelProcessError(RuntimeError):
 CLOSED = "the model process was closed (the server is stopping)"
 
 
-def pack_segments(segments: Sequence[Segment]) -> bytes:
-    """The batch as bytes for the pipe: per segment its fields and arrays, its polylines as a type
-    list, a points-per-polyline array and one concatenated (P, 2) points array."""
+def pack_request(segments: Sequence[Segment], decode_top_k: int | None) -> bytes:
+    """A batch as bytes for the pipe: whether the child decodes it too (the top-k to decode with)
+    or sends back the outputs for the worker to decode (None), then per segment its fields and
+    arrays, its polylines as a type list, a points-per-polyline array and one concatenated (P, 2)
+    points array."""
     rows = []
     for s in segments:
         lines = s.polylines
@@ -71,34 +73,27 @@ def pack_segments(segments: Sequence[Segment]) -> bytes:
             isinstance(s, ValidatedSegment), s.id, s.dt, s.agent_ids, s.agent_types,
             *(getattr(s, name) for name in _SEGMENT_ARRAYS), [p.type for p in lines], sizes, points,
         ))
-    return pickle.dumps(rows, protocol=_PICKLE)
+    return pickle.dumps((decode_top_k, rows), protocol=_PICKLE)
 
 
-def unpack_segments(data: bytes) -> list[Segment]:
-    """`pack_segments`' bytes -> the segments, each of its original class (a ValidatedSegment
-    stays one, so build_features does not validate it again)."""
-    rows = pickle.loads(data)
+def unpack_request(data: bytes) -> tuple[int | None, list[Segment]]:
+    """`pack_request`'s bytes -> (decode_top_k, the segments), each segment of its original class
+    (a ValidatedSegment stays one, so build_features does not validate it again)."""
+    decode_top_k, rows = pickle.loads(data)
     out: list[Segment] = []
     for validated, seg_id, dt, ids, types, *arrays, line_types, sizes, points in rows:
         pieces = np.split(points, np.cumsum(sizes)[:-1]) if len(sizes) else []
         kind = ValidatedSegment if validated else Segment
         lines = [Polyline(t, p) for t, p in zip(line_types, pieces, strict=True)]
         out.append(kind(seg_id, dt, ids, types, *arrays, polylines=lines))
-    return out
-
-
-def pack_request(segments: Sequence[Segment], decode_top_k: int | None) -> bytes:
-    """A batch for the child: its packed segments and whether the child decodes it too (the
-    top-k to decode with) or sends back the outputs for the worker to decode (None)."""
-    return pickle.dumps((decode_top_k, pack_segments(segments)), protocol=_PICKLE)
+    return decode_top_k, out
 
 
 def _reply(runtime: Any, data: bytes) -> tuple[Any, ...]:
     """("decoded", results) when the worker asked for the whole batch; otherwise ("forward",
     frames, outputs): ModelRuntime.forward, a frame's segment left out when it is the one the
     worker sent (it has it), so that only the frames' small arrays and the outputs cross back."""
-    decode_top_k, packed = pickle.loads(data)
-    segments = unpack_segments(packed)
+    decode_top_k, segments = unpack_request(data)
     frames, outputs = runtime.forward(segments)
     if decode_top_k is not None:
         return ("decoded", runtime.decode(frames, outputs, decode_top_k))

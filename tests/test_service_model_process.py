@@ -27,7 +27,7 @@ from model.features import (
     validate_segment,
 )
 from service.client import GrpcClient, HttpClient
-from service.model_process import ModelProcess, ModelProcessError, pack_segments, unpack_segments
+from service.model_process import ModelProcess, ModelProcessError, pack_request, unpack_request
 from service.runtime import ModelRuntime
 
 CFG = FeatureConfig()
@@ -116,13 +116,13 @@ def test_packed_segments_come_back_equal_and_of_their_class(seed):
     rng = np.random.default_rng(100 + seed)
     segments.append(random_segment(rng, "plain", 3, 4))  # not validated: stays a plain Segment
     segments.append(validate_segment(random_segment(rng, "no-map", 2, 0), CFG))
-    back = unpack_segments(pack_segments(segments))
+    _, back = unpack_request(pack_request(segments, None))
     for a, b in zip(back, segments, strict=True):
         assert_same_segment(a, b)
 
 
 def test_an_empty_batch_packs():
-    assert unpack_segments(pack_segments([])) == []
+    assert unpack_request(pack_request([], None)) == (None, [])
 
 
 # --- the model process against the model in this process ----------------------------------------
