@@ -349,8 +349,8 @@ class Batcher:
             if group is None:  # everything expired or was abandoned while waiting
                 return []
         take = min(len(group), self._cap(group))
-        queued = sum(len(g) for g in self._groups.values()) if p.split_for_overlap else 0
-        if queued >= 2 * SPLIT_MIN_SEGMENTS and not self._computing:
+        queued = self._depth  # every queued job, all groups (nothing is being collected besides)
+        if p.split_for_overlap and queued >= 2 * SPLIT_MIN_SEGMENTS and not self._computing:
             # nothing is being decoded: a batch of everything queued would leave the model process
             # idle while it is decoded and answered, and its clients' next requests would all wait
             # for it; half of it now lets the other half compute while this half is decoded
@@ -359,7 +359,6 @@ class Batcher:
             # a backlog that formed while the model was busy: leave about half of it queued, so the
             # next batch is ready when this one ends and the event loop answers this one's clients
             # (and reads their next requests) while the model computes, instead of in turn
-            queued = sum(len(g) for g in self._groups.values())
             take = min(take, max(1, math.ceil(queued / 2)))
         sizes = p.batch_sizes
         if sizes and take not in sizes:
