@@ -177,9 +177,8 @@ class Server:
                 out["rows_real"] = float(line.split()[1])
             elif line.startswith('riskscreen_batch_agent_rows_total{kind="padding"}'):
                 out["rows_padding"] = float(line.split()[1])
-            for where in ("worker", "child"):
-                if line.startswith(f'riskscreen_model_process_decoded_batches_total{{where="{where}"}}'):
-                    out[f"decoded_{where}"] = float(line.split()[1])
+            elif line.startswith('riskscreen_model_process_decoded_batches_total{where="'):
+                out[f"decoded_{line.split(chr(34))[1]}"] = float(line.split()[1])
         return out
 
     def stop(self) -> None:
@@ -206,19 +205,13 @@ def cpu_ticks(stat_path: str) -> tuple[str, int]:
 def with_descendants(pids: list[int]) -> list[int]:
     """`pids` and every live process below them (/proc/<pid>/task/<tid>/children: a child belongs
     to the thread that started it)."""
+    from service_support import child_pids
+
     out, todo = [], list(pids)
     while todo:
         pid = todo.pop()
         out.append(pid)
-        try:
-            tasks = os.listdir(f"/proc/{pid}/task")
-        except OSError:
-            continue
-        for tid in tasks:
-            try:
-                todo += [int(c) for c in Path(f"/proc/{pid}/task/{tid}/children").read_text().split()]
-            except OSError:
-                continue
+        todo += child_pids(pid)
     return out
 
 

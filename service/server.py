@@ -137,9 +137,10 @@ async def serve(
     runtime = ModelRuntime(**options)  # checks the file and reads its metadata
     model_process = None
     if cfg.model_process:  # the child holds this worker's one session
+        decoded = {where: metrics.model_process_decoded.labels(where=where) for where in ("worker", "child")}
         model_process = ModelProcess(
             options, warm=cfg.warmup, on_restart=metrics.model_process_restarts.inc,
-            on_decoded=lambda where: metrics.model_process_decoded.labels(where=where).inc(),
+            on_decoded=lambda where: decoded[where].inc(),  # per batch: label children bound once
         )
         runtime.release_session()
     maps = load_maps(cfg.maps)

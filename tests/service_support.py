@@ -159,6 +159,22 @@ def server_handle(model_path: str | Path, **overrides: Any) -> Any:
     return ServerHandle(load_service_config(overrides=knobs, environ={}))
 
 
+def child_pids(pid: int) -> list[int]:
+    """The direct children of `pid` (/proc/<pid>/task/<tid>/children: a child belongs to the
+    thread that started it); [] for a process that is gone."""
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return []
+    out: list[int] = []
+    for tid in tasks:
+        try:
+            out += [int(c) for c in Path(f"/proc/{pid}/task/{tid}/children").read_text().split()]
+        except OSError:  # a thread that ended meanwhile
+            continue
+    return out
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

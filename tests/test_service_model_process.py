@@ -15,7 +15,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from service_support import build_test_model, make_segment, server_handle
+from service_support import build_test_model, child_pids, make_segment, server_handle
 
 from model.features import (
     AGENT_TYPES,
@@ -260,14 +260,7 @@ def test_a_model_the_child_cannot_open_is_a_clear_start_error(tmp_path):
 def _children(pid: int) -> set[int]:
     """The spawned processes (model processes) among `pid`'s children; not multiprocessing's
     resource tracker, which the first spawn in a process starts too (when this test runs alone)."""
-    out = set()
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        try:
-            with open(f"/proc/{pid}/task/{tid}/children") as f:
-                out |= {int(c) for c in f.read().split()}
-        except FileNotFoundError:  # a thread that ended meanwhile
-            continue
-    return {c for c in out if b"spawn_main" in _cmdline(c)}
+    return {c for c in child_pids(pid) if b"spawn_main" in _cmdline(c)}
 
 
 def _cmdline(pid: int) -> bytes:
