@@ -18,3 +18,10 @@ def compiled(fn):
         return numba.njit(cache=True, **JIT_OPTIONS)(fn)
     except RuntimeError:  # numba: "cannot cache function ...: no locator available"
         return numba.njit(cache=False, **JIT_OPTIONS)(fn)
+
+
+def inlined(fn):
+    """A small loop helper compiled into each caller (numba inlines it when typing the caller):
+    a call between compiled functions costs a reference count update of every array argument,
+    which in a loop over a body's numbers was most of its time."""
+    return numba.njit(inline="always", **JIT_OPTIONS)(fn)

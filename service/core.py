@@ -212,6 +212,16 @@ class ScoringCore:
         prefix = (lambda i: f"[{i}].") if isinstance(payload, list) else (lambda i: "")
         return [self.to_segment(s, prefix(i)) for i, s in enumerate(parsed)]
 
+    def prepare_body(self, body: bytes) -> tuple[bool, list[tuple[Segment, int]]] | None:
+        """A POST /score body read straight from its bytes -> (whether it is a list, [(segment,
+        agents)]), or None: then parse it and call `prepare_request`, which answers (or names the
+        error). service.json_read says which bodies it reads."""
+        read = self.validator.from_json_body(body)
+        if read is None:
+            return None
+        listed, segments = read
+        return listed, [(seg, seg.num_agents) for seg in segments]
+
     def prepare_wire(self, raw: bytes, start: int = 0,
                      length: int | None = None) -> tuple[Segment, int] | None:
         """Segment message bytes raw[start:start + length] -> (ValidatedSegment, agents) read

@@ -349,13 +349,18 @@ class _RequestContext:
             )
 
 
-def _decode(core: ScoringCore, body: bytes) -> tuple[Any, list[Any]]:
-    """Body bytes -> (JSON payload, prepared segments); InputError when anything is wrong."""
+def _decode(core: ScoringCore, body: bytes) -> tuple[bool, list[Any]]:
+    """Body bytes -> (whether the body is a list, prepared segments); InputError when anything is
+    wrong. Read straight from the bytes when it is in plain form (service.json_read), else parsed
+    (orjson) and validated."""
+    fast = core.prepare_body(body)
+    if fast is not None:
+        return fast
     try:
         payload = _load_json(body)
     except (ValueError, UnicodeDecodeError) as exc:
         raise InputError.one("body", f"not valid JSON: {exc}", "json_invalid") from None
-    return payload, core.prepare_request(payload)
+    return isinstance(payload, list), core.prepare_request(payload)
 
 
 def _score_responses(schemas: Schemas) -> dict[int | str, dict[str, Any]]:
@@ -437,10 +442,10 @@ def _add_score_route(app: FastAPI, core: ScoringCore) -> Callable[[Request], Any
             body = await _read_body(request, core.cfg.max_payload_bytes)
             timeout = _timeout_s(request)
             if len(body) <= OFF_LOOP_BODY_BYTES:
-                payload, prepared = _decode(core, body)
+                listed, prepared = _decode(core, body)
             else:  # a large body is parsed beside the event loop: health probes do not wait for it
                 loop = asyncio.get_running_loop()
-                payload, prepared = await loop.run_in_executor(decode_pool, _decode, core, body)
+                listed, prepared = await loop.run_in_executor(decode_pool, _decode, core, body)
             request.state.segments = len(prepared)
             if await request.is_disconnected():
                 raise ClientGone("the client disconnected before its segments were queued")
@@ -455,7 +460,7 @@ def _add_score_route(app: FastAPI, core: ScoringCore) -> Callable[[Request], Any
             return _service_error_response(exc, core, rid, retry_after)
         results = [core.result_json(s) for s in scored]
         return Response(
-            dump_json(results if isinstance(payload, list) else results[0]), media_type="application/json"
+            dump_json(results if listed else results[0]), media_type="application/json"
         )
 
     return score

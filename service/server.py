@@ -69,9 +69,9 @@ def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
 def _warm_up(runtime: Any, model_process: Any, warm: bool) -> None:
     """Before ready: start the model process if there is one (it opens and warms its own
     session), and with `warm` run every shape bucket and compiled loop once: the model's (here
-    the decoder's alone when there is a model process), the gRPC reader's and the JSON body
-    scan's."""
-    from service import json_scan, wire_read
+    the decoder's alone when there is a model process), the gRPC reader's, the JSON body
+    reader's and the JSON body scan's."""
+    from service import json_read, json_scan, wire_read
     from service.runtime import compile_loops
 
     if model_process is not None:
@@ -83,6 +83,7 @@ def _warm_up(runtime: Any, model_process: Any, warm: bool) -> None:
         runtime.warm_up()
     if warm:
         wire_read.warm_up()
+        json_read.warm_up()
         json_scan.warm_up()
 
 

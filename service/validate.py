@@ -9,7 +9,8 @@ faster than `np.asarray` on them: 1.8 vs 4.6 us for 10 values). A segment that p
 `model.features.ValidatedSegment` (normalised exactly as `validate_segment` would, so
 `build_features` does not check it again). gRPC segments are first read straight from their
 bytes (`from_wire`, service/wire_read.py: no message objects at all); what that reader does not
-take goes through protobuf and `from_proto`.
+take goes through protobuf and `from_proto`. JSON bodies likewise (`from_json_body`,
+service/json_read.py), else orjson and `from_json`.
 
 Anything these checks do not accept with certainty (a bad value, an unexpected type, an unknown
 map_id, ...) returns None, and the caller runs the reference path (pydantic, then
@@ -29,7 +30,7 @@ import numpy as np
 
 from model.features import POLYLINE_TYPES, Polyline, ValidatedSegment, scene_origin
 from risk_labels.types import normalise_agent_type
-from service import wire_read
+from service import json_read, wire_read
 from service.schemas import MAX_ID_CHARS, MAX_SIZE_M, MAX_SPEED_MS, InputLimits
 
 ARRAY_FIELDS = ("x", "y", "vx", "vy", "heading")
@@ -91,12 +92,29 @@ class FastValidator:
         if w is None:
             return None
         try:
-            seg = self._finish(w.id, w.dt, w.agent_ids, w.agent_types, w.length, w.width, w.stacked, w.valid,
-                               w.poly_types, w.counts, w.points, w.map_id)
+            seg = self._finish_read(w)
         except _NOT_CERTAIN:
             return None
         self.accepted += 1
         return seg
+
+    def from_json_body(self, body: bytes) -> tuple[bool, list[ValidatedSegment]] | None:
+        """A POST /score body read straight from its bytes (service.json_read, no Python objects
+        per number): (whether it is a list, its segments), or None: then parse the body and call
+        `from_json` per segment (which takes the reference path for anything it does not accept).
+        All segments or none, as `ScoringCore.prepare_request`. Not counted as deferred: the
+        parsed path that follows counts."""
+        lim = self.limits
+        read = json_read.read_body(body, lim.max_segments_per_request, lim.max_agents, lim.dt)
+        if read is None:
+            return None
+        listed, segments = read
+        try:
+            out = [self._finish_read(w) for w in segments]
+        except _NOT_CERTAIN:
+            return None
+        self.accepted += len(out)
+        return listed, out
 
     def _attempt(self, fn: Callable[[Any], ValidatedSegment], value: Any) -> ValidatedSegment | None:
         try:
@@ -244,7 +262,12 @@ class FastValidator:
             map_id,
         )
 
-    # -- the checks both share -------------------------------------------------------------
+    # -- the checks all share --------------------------------------------------------------
+
+    def _finish_read(self, w: wire_read.WireSegment) -> ValidatedSegment:
+        """A segment read from bytes (protobuf or JSON) -> ValidatedSegment, or _Reject."""
+        return self._finish(w.id, w.dt, w.agent_ids, w.agent_types, w.length, w.width, w.stacked, w.valid,
+                            w.poly_types, w.counts, w.points, w.map_id)
 
     def _canonical_type(self, name: Any) -> str:
         if type(name) is not str:

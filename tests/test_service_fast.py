@@ -34,6 +34,11 @@ MAP = [
 
 @pytest.fixture(scope="module")
 def core(tmp_path_factory):
+    return fast_test_core(tmp_path_factory)
+
+
+def fast_test_core(tmp_path_factory):
+    """A ScoringCore over a tiny test model, at most 4 segments per request, one map "town"."""
     path = build_test_model(tmp_path_factory.mktemp("fast") / "m.onnx")
     cfg = load_service_config(overrides={"model": str(path), "max_segments_per_request": 4}, environ={})
     runtime = ModelRuntime(path, providers=("CPUExecutionProvider",))

@@ -346,7 +346,8 @@ def test_unexpected_errors_are_internal_without_internals_on_both_protocols(serv
     def boom(*args, **kwargs):
         raise RuntimeError("/secret/path/model.onnx exploded")
 
-    monkeypatch.setattr(server.core, "prepare_request", boom)  # HTTP's way in (fast and reference paths)
+    monkeypatch.setattr(server.core, "prepare_body", boom)  # HTTP's ways in (straight from the bytes,
+    monkeypatch.setattr(server.core, "prepare_request", boom)  # and the fast and reference paths)
     monkeypatch.setattr(server.core, "prepare_wire", boom)  # gRPC's (straight from the bytes,
     monkeypatch.setattr(server.core, "prepare_message", boom)  # and through protobuf messages)
     r = httpx.post(server.http_url + "/score", json=make_segment("x"), headers={"x-request-id": "rid-500"})
@@ -489,14 +490,14 @@ def test_health_answers_while_a_large_body_is_being_validated(server, monkeypatc
 
     from service.http_app import OFF_LOOP_BODY_BYTES
 
-    real_prepare, entered = server.core.prepare_request, threading.Event()
+    real_prepare, entered = server.core.prepare_body, threading.Event()
 
-    def slow_prepare(payload, *args, **kwargs):  # validation that takes a while, holding its thread
+    def slow_prepare(body, *args, **kwargs):  # reading that takes a while, holding its thread
         entered.set()
         time.sleep(3.0)
-        return real_prepare(payload, *args, **kwargs)
+        return real_prepare(body, *args, **kwargs)
 
-    monkeypatch.setattr(server.core, "prepare_request", slow_prepare)
+    monkeypatch.setattr(server.core, "prepare_body", slow_prepare)  # the body is in plain form
     big = make_segment("big", n_agents=1)
     big["map"]["polylines"] = [{"type": "other", "points": [[float(i), 1.0] for i in range(200)]}] * 40
     body = json.dumps(big).encode()
