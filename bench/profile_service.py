@@ -3,14 +3,15 @@
     python bench/profile_service.py                   # tiny untrained network, 64 real segments
     python bench/profile_service.py --model model/bundled/riskscreen-small.onnx --html out.html
 
-Runs, in this process and one thread, what a server does per request: HTTP (orjson body ->
-validation -> features -> onnxruntime -> decoding -> result JSON -> orjson) and gRPC (request
-bytes -> validation, read as service.wire_read reads them -> ... -> Result bytes, written as
-service.wire writes them), batch size 1, under pyinstrument (`pip install pyinstrument`, in the
-`dev` extra), and prints the profile plus the mean CPU milliseconds per segment of each stage
-(process CPU time, so less disturbed by other load than wall time; taken in a second, unprofiled
-pass; onnxruntime's threads wind down after each model call, so the stage after the model is
-charged a little of their time).
+Runs, in this process and one thread, what a server does per request: HTTP (body bytes ->
+validation, read as service.json_read reads them -> features -> onnxruntime -> decoding ->
+result JSON -> orjson) and gRPC (request bytes -> validation, read as service.wire_read reads
+them -> ... -> Result bytes, written as service.wire writes them), batch size 1, under
+pyinstrument (`pip install pyinstrument`, in the `dev` extra), and prints the profile plus the
+mean CPU milliseconds per segment of each stage (process CPU time, so less disturbed by other
+load than wall time; taken in a second, unprofiled pass; onnxruntime's threads wind down after
+each model call, so the stage after the model is charged a little of their time), then the
+reading and validation paths side by side.
 """
 
 from __future__ import annotations
@@ -73,8 +74,7 @@ def main() -> None:
         return out
 
     def http_one(body: bytes) -> bytes:
-        payload = timed("http: orjson.loads", orjson.loads, body)
-        prepared = timed("http: validate + convert", lambda: [core.prepare(payload)])
+        prepared = timed("http: read + validate (from the bytes)", lambda: core.prepare_body(body)[1])
         results = timed(MODEL_STAGE, runtime.score, [p[0] for p in prepared], core.top_k)
         out = timed("http: result_json", lambda: [core.result_json(ScoredSegment(r, 0, 0)) for r in results])
         return timed("http: orjson.dumps", dump_json, out[0])
@@ -118,17 +118,25 @@ def main() -> None:
         share = 2 if name.startswith("model") else 1  # the model stage ran for both protocols
         print(f"  {name:40s} {1000 * s / (n * share):7.2f}")
     requests = [pb2.ScoreRequest.FromString(w) for w in requests_pb]
-    compare_validation(core, [orjson.loads(b) for b in bodies], requests)
+    compare_validation(core, bodies, requests)
 
 
-def compare_validation(core, payloads: list, requests: list) -> None:
+def compare_validation(core, bodies: list[bytes], requests: list) -> None:
     """Fast validation vs the reference path (pydantic + validate_segment), same segments, same run."""
     import timeit
 
-    from service.convert import segment_to_dict
+    import orjson
 
+    from service.convert import segment_to_dict
+    from service.http_app import _load_json
+
+    payloads = [orjson.loads(b) for b in bodies]
     messages = [r.segments[0] for r in requests]
     variants = {
+        "JSON body, parsed (http_app._load_json + validate.py)": lambda: [
+            core.prepare_request(_load_json(b)) for b in bodies
+        ],
+        "JSON body bytes, read directly (json_read.py)": lambda: [core.prepare_body(b) for b in bodies],
         "JSON, reference (pydantic + validate_segment)": lambda: [
             core.to_segment(core.parse(p)[0]) for p in payloads
         ],
@@ -141,10 +149,11 @@ def compare_validation(core, payloads: list, requests: list) -> None:
     }
     raw = [m.SerializeToString() for m in messages]
     assert all(core.prepare_wire(b) is not None for b in raw)  # none fell back to the message path
-    print("validation, ms per segment (best of 5 x 3 passes):")
+    assert all(core.prepare_body(b) is not None for b in bodies)  # nor to the JSON parser
+    print("reading and validation, ms per segment (best of 5 x 3 passes):")
     for name, fn in variants.items():
         best = min(timeit.repeat(fn, number=3, repeat=5)) / (3 * len(payloads))
-        print(f"  {name:48s} {1000 * best:7.3f}")
+        print(f"  {name:54s} {1000 * best:7.3f}")
 
 
 if __name__ == "__main__":

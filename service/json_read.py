@@ -2,8 +2,8 @@
 
 Why: turning a body into arrays through a parser took about half a millisecond of the event loop
 per median segment (orjson builds a dict and a Python float per number, then the validator walks
-those lists into numpy; 0.47 ms for the bench's 37 KB segment), a third of the HTTP event loop's
-time on its requests. One compiled pass checks the body against the segment schema's form and
+those lists into numpy; 0.47 ms for the bench's 37 KB segment), a fifth of the HTTP event loop's
+CPU per segment. One compiled pass checks the body against the segment schema's form and
 writes every number into one float64 array and every structure into index tables; what is left
 in Python is a few slices per segment.
 
@@ -14,12 +14,10 @@ non-ASCII text, null, unknown or repeated keys, bad JSON, ...), returns None, an
 parses the body as before (service.http_app: orjson, then the fast validator or the reference
 path), so that accepted input, answers and error messages are the same either way.
 
-Numbers equal orjson's bit for bit (tests compare them on random and real bodies): an integer
-token is converted as an integer (so `-0` is 0.0, as Python's int gives it); a decimal one whose
-digits fit in 53 bits with a decimal exponent within +-22 is one correctly rounded IEEE product
-or quotient by an exact power of ten (Clinger's fast path); any other goes to the C library's
-`strtod`, which rounds correctly too. strtod reads the locale's decimal point, so `warm_up`
-checks the reader against orjson and turns it off (`ENABLED`) where they differ.
+Numbers equal orjson's bit for bit: service.json_numbers converts them (an integer token as an
+integer, decimals correctly rounded; tests compare them with Python's float on random and edge
+tokens). Its last resort is the C library's `strtod`, which reads the locale's decimal point,
+so `warm_up` checks the reader against orjson and turns it off (`ENABLED`) where they differ.
 """
 
 from __future__ import annotations
