@@ -156,11 +156,12 @@ class Server:
 
     def stats(self) -> dict[str, float]:
         """Counters of the server's /metrics (summed over workers): batch sizes, agent rows, and
-        with --model-process the batches decoded in the worker and in the child."""
+        with --model-process the batches decoded in the worker, in the child and alone."""
         import httpx
 
         out = {"batch_sum": 0.0, "batch_count": 0.0, "rows_real": 0.0, "rows_padding": 0.0,
-               "failed_http": 0.0, "failed_grpc": 0.0, "decoded_worker": 0.0, "decoded_child": 0.0}
+               "failed_http": 0.0, "failed_grpc": 0.0, "decoded_worker": 0.0, "decoded_child": 0.0,
+               "decoded_alone": 0.0}
         for line in httpx.get(f"http://127.0.0.1:{self.http_port}/metrics", timeout=10).text.splitlines():
             if line.startswith("riskscreen_requests_total{"):  # failed answers, per protocol
                 labels, value = line.rsplit(" ", 1)

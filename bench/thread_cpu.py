@@ -80,7 +80,8 @@ def main() -> None:
           f"{r['mean_batch']:.1f}, server CPU {r['cpu_ms']:.2f} ms/segment")
     if any(decoded.values()):  # --model-process: where its batches were decoded
         print(f"batches decoded in the worker {decoded['decoded_worker']:.0f}, "
-              f"in the model process {decoded['decoded_child']:.0f}")
+              f"in the model process {decoded['decoded_child']:.0f}, "
+              f"scored whole in the worker (one segment) {decoded['decoded_alone']:.0f}")
     print("| process | thread | comm | CPU ms/segment | share of the wall |")
     print("|---|---|---|---|---|")
     main_pid = server.pids[0]

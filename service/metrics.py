@@ -109,7 +109,8 @@ class Metrics:
         self.model_process_decoded = Counter(
             "riskscreen_model_process_decoded_batches",
             "Batches a --model-process worker decoded, by where: in the worker (while the child "
-            "computes the next batch) or in the child (while the worker's decoding was behind)",
+            "computes the next batch), in the child (while the worker's decoding was behind), or "
+            "alone (a batch of one with nothing to overlap, scored whole by the worker)",
             ["where"],
             registry=r,
         )

@@ -10,6 +10,11 @@ worker while the child already computes the next batch. So the work of a batch i
 two processes and two stages: the child (features, onnxruntime) and the worker (event loop and
 decoding) each take about half of it (per-thread CPU in the docs).
 
+A batch of one segment with no decoding owed (a lone client's) is scored whole in the worker,
+whose own session is warmed for batches of one: there is nothing to overlap it with, and the
+pipe and the second process cost it 1-2 ms of CPU (0.68-0.89x the segments/s of a server
+without the option at one client, docs/SERVICE.md "Ninth pass").
+
 A guard for decoding heavier than the child's stage: when a batch's outputs come back while the
 batch before is still waiting for or in its decoding, the next batch is decoded in the child too
 and its results come back whole; once the worker keeps up, decoding returns to it. In the bench's
@@ -46,6 +51,7 @@ from service.workers import die_with_parent
 log = logging.getLogger("riskscreen.service")
 
 START_TIMEOUT_S = 600.0  # spawn, imports, the session and warm-up (every shape bucket): ~5-20 s here
+WHERE_DECODED = ("worker", "child", "alone")  # the metric's labels: see ModelProcess.scorer
 REPLY_TIMEOUT_S = 120.0  # a batch's answer; a child silent this long is taken for hung and replaced
 STOP_TIMEOUT_S = 5.0  # after the pipe closes, the child's time to exit before it is killed
 _SEGMENT_ARRAYS = ("length", "width", "x", "y", "vx", "vy", "heading", "valid")
@@ -210,11 +216,19 @@ class ModelProcess:
 
     def scorer(self, runtime: Any) -> Callable[[Sequence[Segment], int], Any]:
         """The batcher's scorer: per batch either two stages, `forward` in the child (model thread)
-        then `runtime.decode` (the worker's ModelRuntime, its session released) as the returned
-        callable (the finisher thread), or, while the worker's decoding is behind, the results
-        decoded in the child."""
+        then `runtime.decode` (the worker's ModelRuntime) as the returned callable (the finisher
+        thread), or, while the worker's decoding is behind, the results decoded in the child.
+        A batch of one segment while no decoding is owed (one client: nothing could overlap it)
+        is scored whole by the worker's own session: the trip through the pipe and the second
+        process cost it more than they could win."""
 
         def score(segments: Sequence[Segment], top_k: int) -> Any:
+            alone = len(segments) == 1 and self._decodes_handed == self._decodes_done
+            if alone and runtime.session is not None:
+                results = runtime.score(segments, top_k)  # nothing to overlap: no trip to the child
+                self._worker_behind = False  # nothing is owed
+                self._count("alone")
+                return results
             if self._worker_behind:
                 results = self.decoded(segments, top_k)
                 self._worker_behind = self._decodes_handed > self._decodes_done

@@ -204,8 +204,8 @@ class ModelRuntime:
         }
 
     def release_session(self) -> None:
-        """Drop the onnxruntime session (`--model-process`: the child process holds the one this
-        worker runs; this one only checked the file and read its metadata)."""
+        """Drop the onnxruntime session (a caller whose model runs elsewhere: this one only checked
+        the file and read its metadata)."""
         self.session = None
 
     def run(self, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -222,10 +222,11 @@ class ModelRuntime:
         self.session.run_with_iobinding(binding)
         return dict(zip(self.output_names, binding.copy_outputs_to_cpu(), strict=True))
 
-    def warm_up(self) -> int:
-        """Run every bucket shape once (so none is planned on a live request) and compile the
-        feature builder's map loops and the decoder's track and pair loops; returns how many shapes."""
-        shapes = self.buckets.all_shapes()
+    def warm_up(self, batch_sizes: Sequence[int] | None = None) -> int:
+        """Run every bucket shape once (so none is planned on a live request), or those of
+        `batch_sizes` only, and compile the feature builder's map loops and the decoder's track and
+        pair loops; returns how many shapes."""
+        shapes = [s for s in self.buckets.all_shapes() if batch_sizes is None or s[0] in batch_sizes]
         t0 = time.perf_counter()
         compile_loops()
         for b, n, m in shapes:

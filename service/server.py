@@ -68,17 +68,16 @@ def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
 
 def _warm_up(runtime: Any, model_process: Any, warm: bool) -> None:
     """Before ready: start the model process if there is one (it opens and warms its own
-    session), and with `warm` run every shape bucket and compiled loop once: the model's (here
-    the decoder's alone when there is a model process), the gRPC reader's, the JSON body
-    reader's and the JSON body scan's."""
+    session), and with `warm` run every shape bucket and compiled loop once: the model's (with
+    a model process, this worker's session for batches of one only), the gRPC reader's, the
+    JSON body reader's and the JSON body scan's."""
     from service import json_read, json_scan, wire_read
-    from service.runtime import compile_loops
 
     if model_process is not None:
         model_process.start()
         runtime.num_modes = model_process.num_modes
-        if warm:
-            compile_loops()  # this worker decodes what its model process computes
+        if warm:  # this worker decodes what its model process computes, and scores lone segments
+            runtime.warm_up(batch_sizes=(1,))
     elif warm:
         runtime.warm_up()
     if warm:
@@ -129,7 +128,7 @@ async def serve(
     from service.core import ScoringCore, load_maps
     from service.grpc_server import create_grpc_server, set_serving
     from service.http_app import create_app
-    from service.model_process import ModelProcess
+    from service.model_process import WHERE_DECODED, ModelProcess
     from service.runtime import ModelRuntime
 
     loop = asyncio.get_running_loop()
@@ -137,13 +136,12 @@ async def serve(
     options = runtime_options(cfg)
     runtime = ModelRuntime(**options)  # checks the file and reads its metadata
     model_process = None
-    if cfg.model_process:  # the child holds this worker's one session
-        decoded = {where: metrics.model_process_decoded.labels(where=where) for where in ("worker", "child")}
+    if cfg.model_process:  # the child runs the batches; this worker's session the lone segments
+        decoded = {where: metrics.model_process_decoded.labels(where=where) for where in WHERE_DECODED}
         model_process = ModelProcess(
             options, warm=cfg.warmup, on_restart=metrics.model_process_restarts.inc,
             on_decoded=lambda where: decoded[where].inc(),  # per batch: label children bound once
         )
-        runtime.release_session()
     maps = load_maps(cfg.maps)
     metrics.model_info.labels(runtime.name, runtime.version, runtime.sha256, runtime.provider).set(1)
     scorer = None if model_process is None else model_process.scorer(runtime)

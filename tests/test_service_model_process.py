@@ -195,6 +195,37 @@ def test_the_child_decodes_while_the_worker_is_behind_and_stops_when_it_catches_
         mp.close()
 
 
+def test_a_lone_segment_with_nothing_to_overlap_is_scored_whole_in_the_worker(runtime_options):
+    """One segment while no decoding is owed: the worker's own session scores it (no trip to the
+    child, which is not even needed then); anything else goes to the child as before."""
+    runtime = ModelRuntime(**runtime_options)
+    worker = ModelRuntime(**runtime_options)  # the server keeps its session with --model-process
+    where = []
+    mp = ModelProcess(runtime_options, warm=False, on_decoded=where.append)
+    mp.start()
+    try:
+        score = mp.scorer(worker)
+        one, two = batch(30, 1), batch(31, 2)
+        alone = score(one, 2)
+        assert isinstance(alone, list)
+        assert_same_results(alone, runtime.score(one, 2))
+        pair = score(two, 2)  # two segments: the child's stage, decoding left
+        assert callable(pair)
+        owed = score(one, 2)  # one segment, but the pair's decoding is owed: to the child
+        assert callable(owed)
+        assert_same_results(pair(), runtime.score(two, 2))
+        assert_same_results(owed(), runtime.score(one, 2))
+        os.kill(mp.pid, signal.SIGKILL)
+        mp._proc.join(10)
+        assert_same_results(score(one, 2), runtime.score(one, 2))  # the dead child is not needed
+        assert mp.restarts == 0
+        assert_same_results(score(two, 2)(), runtime.score(two, 2))  # this batch starts it again
+        assert mp.restarts == 1
+        assert where == ["alone", "worker", "worker", "alone", "worker"]
+    finally:
+        mp.close()
+
+
 def score_now(mp, segments, runtime):
     return mp.scorer(runtime)(segments, 2)()
 
@@ -287,8 +318,8 @@ def test_a_server_with_a_model_process_answers_as_one_without(model_path):
                         k: v for k, v in w.items() if not k.endswith("_ms")}
             os.kill(kids.pop(), signal.SIGKILL)  # the next request's batch starts a new child
             time.sleep(0.5)
-            again = c.score(segments[0])
-            assert again["scenario_score"] == want[0]["scenario_score"]
+            again = c.score(segments[:4])  # one batch of 4 (a lone segment is scored in the worker)
+            assert [r["scenario_score"] for r in again] == [w["scenario_score"] for w in want[:4]]
             metrics = httpx.get(f"{handle.http_url}/metrics", timeout=10).text
             assert "riskscreen_model_process_restarts_total 1.0" in metrics
             decoded = [float(line.split()[1]) for line in metrics.splitlines()
