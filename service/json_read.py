@@ -47,9 +47,9 @@ for _row, _name in enumerate(KEY_NAMES):
     KEYS[_row, :len(_name)] = np.frombuffer(_name.encode(), np.uint8)
 
 # tables: one row per segment / agent / polyline; -1 where a field was absent
-S_ID, S_DT, S_AGENT0, S_AGENTS, S_POLY0, S_POLYS, S_MAP_ID, S_MAP = 0, 2, 3, 4, 5, 6, 7, 9
-SEG_COLUMNS = 10  # id (start, end), dt (index into the numbers), agents (first, count),
-# polylines (first, count), map_id (start, end), 1 if "map" was given
+S_ID, S_DT, S_AGENT0, S_AGENTS, S_POLY0, S_POLYS, S_MAP_ID = 0, 2, 3, 4, 5, 6, 7
+SEG_COLUMNS = 9  # id (start, end), dt (index into the numbers), agents (first, count),
+# polylines (first, count), map_id (start, end)
 A_ID, A_TYPE, A_LENGTH, A_WIDTH, A_ARRAYS, A_VALID = 0, 2, 4, 5, 6, 16
 AGENT_COLUMNS = 18  # id, type (start, end); length, width (index); x, y, vx, vy, heading
 # (first index, count) each; valid (first index into the flags, count)
@@ -328,7 +328,6 @@ def _segment(b, i, base, nums, flags, segs, agents, polys, used, names, lengths)
                     return -1
         else:  # map
             i = _map(b, i, base, nums, polys, used, names, lengths)
-            segs[row, S_MAP] = 1
         if i < 0:
             return -1
         i, more = _after_item(b, i, CLOSE_OBJECT)

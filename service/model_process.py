@@ -29,7 +29,7 @@ segments the worker already has.
 
 A child that raises answers the batch with its error and lives on; a child that dies or stops
 answering fails the batch it held (ComputeFailed for its segments, never a hang) and is started
-again before the next batch.
+again before the next batch sent to it (a lone segment scored in the worker does not need it).
 """
 
 from __future__ import annotations
