@@ -51,9 +51,9 @@ from service.workers import die_with_parent
 log = logging.getLogger("riskscreen.service")
 
 START_TIMEOUT_S = 600.0  # spawn, imports, the session and warm-up (every shape bucket): ~5-20 s here
-WHERE_DECODED = ("worker", "child", "alone")  # the metric's labels: see ModelProcess.scorer
 REPLY_TIMEOUT_S = 120.0  # a batch's answer; a child silent this long is taken for hung and replaced
 STOP_TIMEOUT_S = 5.0  # after the pipe closes, the child's time to exit before it is killed
+WHERE_DECODED = ("worker", "child", "alone")  # the metric's labels: see ModelProcess.scorer
 _SEGMENT_ARRAYS = ("length", "width", "x", "y", "vx", "vy", "heading", "valid")
 _PICKLE = pickle.HIGHEST_PROTOCOL
 

@@ -210,7 +210,7 @@ class ModelRuntime:
 
     def run(self, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if self.session is None:
-            raise RuntimeError("this ModelRuntime released its session (the model runs in a model process)")
+            raise RuntimeError("this ModelRuntime released its session (its model runs elsewhere)")
         if not self.io_binding:
             values = self.session.run(self.output_names, {n: features[n] for n in FEATURE_NAMES})
             return dict(zip(self.output_names, values, strict=True))

@@ -144,7 +144,7 @@ def model_process(runtime_options):
 def test_the_child_scores_as_the_model_in_this_process(model_process, runtime_options):
     runtime = ModelRuntime(**runtime_options)
     decoder = ModelRuntime(**runtime_options)
-    decoder.release_session()  # as the server's: metadata only
+    decoder.release_session()  # without a session every batch goes to the child (none is lone)
     score = model_process.scorer(decoder)
     for seed, size in ((1, 1), (2, 3), (3, 8)):
         segments = batch(seed, size)
