@@ -190,5 +190,3 @@ def number(b, i, base):
             return (-value if negative else value), i
     return _strtod(base + start, 0), i
 
-
-one_number = compiled(number.py_func)  # the same, called (for single values; loops inline `number`)

@@ -25,15 +25,16 @@ from __future__ import annotations
 import numpy as np
 import orjson
 
-from risk_labels.jit import compiled
-from service.json_numbers import number, one_number
-from service.wire_read import WireSegment
+from risk_labels.jit import compiled, inlined
+from service.json_numbers import number
+from service.wire_read import WireSegment, texts
 
 ENABLED = True  # False when warm_up found the C library reading numbers differently from orjson
 
 QUOTE, BACKSLASH = ord('"'), ord("\\")
 COMMA, COLON = ord(","), ord(":")
 OPEN_OBJECT, CLOSE_OBJECT, OPEN_ARRAY, CLOSE_ARRAY = (ord(c) for c in "{}[]")
+TRUE, FALSE = np.frombuffer(b"true", np.uint8), np.frombuffer(b"false", np.uint8)
 
 # the schema's keys; each object's key is looked up among its own group (first, count)
 KEY_NAMES = ("id", "dt", "agents", "map", "map_id",  # segment
@@ -48,13 +49,13 @@ for _row, _name in enumerate(KEY_NAMES):
 
 # tables: one row per segment / agent / polyline; -1 where a field was absent
 S_ID, S_DT, S_AGENT0, S_AGENTS, S_POLY0, S_POLYS, S_MAP_ID = 0, 2, 3, 4, 5, 6, 7
-SEG_COLUMNS = 9  # id (start, end), dt (index into the numbers), agents (first, count),
-# polylines (first, count), map_id (start, end)
+SEG_COLUMNS = 9  # id (start, length), dt (index into the numbers), agents (first, count),
+# polylines (first, count), map_id (start, length): string spans as wire_read's, for its texts()
 A_ID, A_TYPE, A_LENGTH, A_WIDTH, A_ARRAYS, A_VALID = 0, 2, 4, 5, 6, 16
-AGENT_COLUMNS = 18  # id, type (start, end); length, width (index); x, y, vx, vy, heading
+AGENT_COLUMNS = 18  # id, type (start, length); length, width (index); x, y, vx, vy, heading
 # (first index, count) each; valid (first index into the flags, count)
 P_TYPE, P_POINTS = 0, 2
-POLY_COLUMNS = 4  # type (start, end), points (first index, number of points)
+POLY_COLUMNS = 4  # type (start, length), points (first index, number of points)
 C_NUMBERS, C_FLAGS, C_SEGMENTS, C_AGENTS, C_POLYS = range(5)  # used rows of each output
 
 
@@ -119,12 +120,61 @@ def _after_item(b, i, close):
     return -1, -1
 
 
+@inlined
+def _open(b, i, bracket):
+    """Position of the first item after the `bracket` at b[i] (and whitespace), or -1."""
+    if i >= b.size or b[i] != bracket:
+        return -1
+    return _ws(b, i + 1)
+
+
+@inlined
+def _member(b, i, names, lengths, group, seen):
+    """(key index within `group`, position of its value, keys seen so far) of the next member of
+    an object; key -1 for an unknown key or one seen before (bits of `seen`)."""
+    k, i = _key(b, i, names, lengths, group[0], group[1])
+    if k < 0 or seen & (1 << k):
+        return -1, -1, seen
+    return k, i, seen | (1 << k)
+
+
+@inlined
+def _text_span(b, i, table, row, column):
+    """The string at b[i] as (start, length) into table[row, column:column + 2]: next, or -1."""
+    s, e, i = _string(b, i)
+    table[row, column] = s
+    table[row, column + 1] = e - s
+    return i
+
+
+@compiled
+def _one_number(b, i, base, nums, used):
+    """One number at b[i] appended to nums: (its index, next), next -1 when there is none."""
+    if used[C_NUMBERS] >= nums.size:
+        return -1, -1
+    value, i = number(b, i, base)
+    nums[used[C_NUMBERS]] = value
+    used[C_NUMBERS] += 1
+    return used[C_NUMBERS] - 1, i
+
+
+@inlined
+def _literal(b, i, word):
+    """Position after `word` (uint8 array) when b[i:] starts with it, else -1."""
+    if i + word.size > b.size:
+        return -1
+    for j in range(word.size):
+        if b[i + j] != word[j]:
+            return -1
+    return i + word.size
+
+
 @compiled
 def _numbers(b, i, base, nums, used):
     """A non-empty array of numbers at b[i] appended to nums: (first index, count, next)."""
-    if i >= b.size or b[i] != OPEN_ARRAY:
+    i = _open(b, i, OPEN_ARRAY)
+    if i < 0:
         return -1, 0, -1
-    i = _ws(b, i + 1)
     first = used[C_NUMBERS]
     more = 1
     while more == 1:
@@ -144,22 +194,18 @@ def _numbers(b, i, base, nums, used):
 @compiled
 def _flags(b, i, flags, used):
     """A non-empty array of true / false at b[i] appended to flags: (first index, count, next)."""
-    if i >= b.size or b[i] != OPEN_ARRAY:
+    i = _open(b, i, OPEN_ARRAY)
+    if i < 0:
         return -1, 0, -1
-    i = _ws(b, i + 1)
     first = used[C_FLAGS]
     more = 1
     while more == 1:
-        if used[C_FLAGS] >= flags.size or i + 4 > b.size:
+        if used[C_FLAGS] >= flags.size:
             return -1, 0, -1
-        if b[i] == 116 and b[i + 1] == 114 and b[i + 2] == 117 and b[i + 3] == 101:  # true
-            flags[used[C_FLAGS]] = True
-            i += 4
-        elif i + 5 <= b.size and b[i] == 102 and b[i + 1] == 97 and b[i + 2] == 108 and b[i + 3] == 115 \
-                and b[i + 4] == 101:  # false
-            flags[used[C_FLAGS]] = False
-            i += 5
-        else:
+        after = _literal(b, i, TRUE)
+        flags[used[C_FLAGS]] = after >= 0
+        i = after if after >= 0 else _literal(b, i, FALSE)
+        if i < 0:
             return -1, 0, -1
         used[C_FLAGS] += 1
         i, more = _after_item(b, i, CLOSE_ARRAY)
@@ -171,9 +217,9 @@ def _flags(b, i, flags, used):
 @compiled
 def _points(b, i, base, nums, used):
     """A non-empty array of [x, y] pairs at b[i] appended to nums: (first index, pairs, next)."""
-    if i >= b.size or b[i] != OPEN_ARRAY:
+    i = _open(b, i, OPEN_ARRAY)
+    if i < 0:
         return -1, 0, -1
-    i = _ws(b, i + 1)
     first = used[C_NUMBERS]
     more = 1
     while more == 1:
@@ -190,29 +236,21 @@ def _points(b, i, base, nums, used):
 def _agent(b, i, base, nums, flags, agents, used, names, lengths):
     """One agent object at b[i] into its row of `agents`: next position, or -1."""
     row = used[C_AGENTS]
-    if row >= agents.shape[0] or i >= b.size or b[i] != OPEN_OBJECT:
+    i = _open(b, i, OPEN_OBJECT)
+    if row >= agents.shape[0] or i < 0:
         return -1
     used[C_AGENTS] += 1
     agents[row, :] = -1
-    i = _ws(b, i + 1)
     seen = 0
     more = 1
     while more == 1:
-        k, i = _key(b, i, names, lengths, AGENT_KEYS[0], AGENT_KEYS[1])
-        if k < 0 or seen & (1 << k):
+        k, i, seen = _member(b, i, names, lengths, AGENT_KEYS, seen)
+        if k < 0:
             return -1
-        seen |= 1 << k
         if k <= 1:  # id, type
-            s, e, i = _string(b, i)
-            agents[row, 2 * k] = s
-            agents[row, 2 * k + 1] = e
+            i = _text_span(b, i, agents, row, 2 * k)
         elif k <= 3:  # length, width
-            if used[C_NUMBERS] >= nums.size:
-                return -1
-            value, i = one_number(b, i, base)
-            nums[used[C_NUMBERS]] = value
-            agents[row, A_LENGTH + k - 2] = used[C_NUMBERS]
-            used[C_NUMBERS] += 1
+            agents[row, A_LENGTH + k - 2], i = _one_number(b, i, base, nums, used)
         elif k <= 8:  # x, y, vx, vy, heading
             first, count, i = _numbers(b, i, base, nums, used)
             agents[row, A_ARRAYS + 2 * (k - 4)] = first
@@ -233,21 +271,18 @@ def _agent(b, i, base, nums, flags, agents, used, names, lengths):
 def _polyline(b, i, base, nums, polys, used, names, lengths):
     """One {"type", "points"} object at b[i] into its row of `polys`: next position, or -1."""
     row = used[C_POLYS]
-    if row >= polys.shape[0] or i >= b.size or b[i] != OPEN_OBJECT:
+    i = _open(b, i, OPEN_OBJECT)
+    if row >= polys.shape[0] or i < 0:
         return -1
     used[C_POLYS] += 1
-    i = _ws(b, i + 1)
     seen = 0
     more = 1
     while more == 1:
-        k, i = _key(b, i, names, lengths, POLYLINE_KEYS[0], POLYLINE_KEYS[1])
-        if k < 0 or seen & (1 << k):
+        k, i, seen = _member(b, i, names, lengths, POLYLINE_KEYS, seen)
+        if k < 0:
             return -1
-        seen |= 1 << k
         if k == 0:
-            s, e, i = _string(b, i)
-            polys[row, P_TYPE] = s
-            polys[row, P_TYPE + 1] = e
+            i = _text_span(b, i, polys, row, P_TYPE)
         else:
             first, count, i = _points(b, i, base, nums, used)
             polys[row, P_POINTS] = first
@@ -263,12 +298,13 @@ def _polyline(b, i, base, nums, polys, used, names, lengths):
 @compiled
 def _map(b, i, base, nums, polys, used, names, lengths):
     """{"polylines": [...]} at b[i] (an empty list allowed): next position, or -1."""
-    if i >= b.size or b[i] != OPEN_OBJECT:
+    i = _open(b, i, OPEN_OBJECT)
+    if i < 0:
         return -1
-    k, i = _key(b, _ws(b, i + 1), names, lengths, MAP_KEYS[0], MAP_KEYS[1])
-    if k < 0 or i >= b.size or b[i] != OPEN_ARRAY:
+    k, i = _key(b, i, names, lengths, MAP_KEYS[0], MAP_KEYS[1])
+    i = _open(b, i, OPEN_ARRAY) if k == 0 else -1
+    if i < 0:
         return -1
-    i = _ws(b, i + 1)
     if i < b.size and b[i] == CLOSE_ARRAY:
         i += 1
     else:
@@ -288,37 +324,26 @@ def _map(b, i, base, nums, polys, used, names, lengths):
 def _segment(b, i, base, nums, flags, segs, agents, polys, used, names, lengths):
     """One segment object at b[i] into its row of `segs`: next position, or -1."""
     row = used[C_SEGMENTS]
-    if row >= segs.shape[0] or i >= b.size or b[i] != OPEN_OBJECT:
+    i = _open(b, i, OPEN_OBJECT)
+    if row >= segs.shape[0] or i < 0:
         return -1
     used[C_SEGMENTS] += 1
     segs[row, :] = -1
     segs[row, S_AGENT0] = used[C_AGENTS]
     segs[row, S_POLY0] = used[C_POLYS]
-    i = _ws(b, i + 1)
     seen = 0
     more = 1
     while more == 1:
-        k, i = _key(b, i, names, lengths, SEGMENT_KEYS[0], SEGMENT_KEYS[1])
-        if k < 0 or seen & (1 << k):
+        k, i, seen = _member(b, i, names, lengths, SEGMENT_KEYS, seen)
+        if k < 0:
             return -1
-        seen |= 1 << k
         if k == 0 or k == 4:  # id, map_id
-            s, e, i = _string(b, i)
-            column = S_ID if k == 0 else S_MAP_ID
-            segs[row, column] = s
-            segs[row, column + 1] = e
+            i = _text_span(b, i, segs, row, S_ID if k == 0 else S_MAP_ID)
         elif k == 1:  # dt
-            if used[C_NUMBERS] >= nums.size:
-                return -1
-            value, i = one_number(b, i, base)
-            nums[used[C_NUMBERS]] = value
-            segs[row, S_DT] = used[C_NUMBERS]
-            used[C_NUMBERS] += 1
+            segs[row, S_DT], i = _one_number(b, i, base, nums, used)
         elif k == 2:  # agents
-            if i >= b.size or b[i] != OPEN_ARRAY:
-                return -1
-            i = _ws(b, i + 1)
-            going = 1
+            i = _open(b, i, OPEN_ARRAY)
+            going = 1 if i >= 0 else 0
             while going == 1:
                 i = _agent(b, i, base, nums, flags, agents, used, names, lengths)
                 if i < 0:
@@ -347,7 +372,7 @@ def _read(b, nums, flags, segs, agents, polys, used, names, lengths):
     i = _ws(b, 0)
     listed = 1 if i < b.size and b[i] == OPEN_ARRAY else 0
     if listed:
-        i = _ws(b, i + 1)
+        i = _open(b, i, OPEN_ARRAY)
     more = 1
     while more == 1:
         i = _segment(b, i, base, nums, flags, segs, agents, polys, used, names, lengths)
@@ -409,14 +434,14 @@ def _assemble(body: bytes, row: np.ndarray, nums: np.ndarray, flags: np.ndarray,
             return None
         out.valid = np.ones((n, t), dtype=bool)
         out.valid[has_valid] = flags[rows[has_valid, A_VALID, None] + np.arange(t)]
-    out.id = _text(body, row, S_ID)
-    out.map_id = _text(body, row, S_MAP_ID) if row[S_MAP_ID] >= 0 else None
+    out.id, out.map_id = texts(body, row[None], S_ID)[0], None
+    if row[S_MAP_ID] >= 0:
+        out.map_id = texts(body, row[None], S_MAP_ID)[0]
     out.dt = float(nums[row[S_DT]]) if row[S_DT] >= 0 else default_dt
-    out.agent_ids = [_text(body, r, A_ID) for r in rows]
-    out.agent_types = [_text(body, r, A_TYPE) for r in rows]
+    out.agent_ids, out.agent_types = texts(body, rows, A_ID), texts(body, rows, A_TYPE)
     out.length, out.width = nums[rows[:, A_LENGTH]], nums[rows[:, A_WIDTH]]
     p = polys[row[S_POLY0]:row[S_POLY0] + row[S_POLYS]]
-    out.poly_types = [_text(body, r, P_TYPE) for r in p]
+    out.poly_types = texts(body, p, P_TYPE)
     out.counts = p[:, P_POINTS + 1].tolist()
     if len(p):  # a map's points lie one after the other in nums
         first = int(p[0, P_POINTS])
@@ -424,10 +449,6 @@ def _assemble(body: bytes, row: np.ndarray, nums: np.ndarray, flags: np.ndarray,
     else:
         out.points = np.zeros((0, 2))
     return out
-
-
-def _text(body: bytes, row: np.ndarray, column: int) -> str:
-    return body[row[column]:row[column + 1]].decode("ascii")
 
 
 def warm_up() -> None:

@@ -265,10 +265,10 @@ def read_segment(raw: bytes, start: int, length: int, max_agents: int, max_polyl
         return None
     out = WireSegment()
     try:
-        out.id = _texts(raw, seg, S_ID)[0]
-        out.map_id = _texts(raw, seg, S_MAP_ID)[0] if seg[0, S_MAP_ID] >= 0 else None
-        out.agent_ids, out.agent_types = _texts(raw, agents, A_ID), _texts(raw, agents, A_TYPE)
-        out.poly_types = _texts(raw, polys, P_TYPE)
+        out.id = texts(raw, seg, S_ID)[0]
+        out.map_id = texts(raw, seg, S_MAP_ID)[0] if seg[0, S_MAP_ID] >= 0 else None
+        out.agent_ids, out.agent_types = texts(raw, agents, A_ID), texts(raw, agents, A_TYPE)
+        out.poly_types = texts(raw, polys, P_TYPE)
     except UnicodeDecodeError:
         return None
     out.dt = _DOUBLE.unpack_from(raw, int(seg[0, S_DT]))[0] if seg[0, S_DT] >= 0 else default_dt
@@ -278,7 +278,7 @@ def read_segment(raw: bytes, start: int, length: int, max_agents: int, max_polyl
     return out
 
 
-def _texts(raw: bytes, rows: np.ndarray, column: int) -> list[str]:
+def texts(raw: bytes, rows: np.ndarray, column: int) -> list[str]:
     """One string field of every row ("" where absent, proto3's default)."""
     spans = zip(rows[:, column].tolist(), rows[:, column + 1].tolist(), strict=True)
     return [raw[s:s + k].decode("utf-8") if s >= 0 else "" for s, k in spans]
