@@ -591,107 +591,40 @@ def _concat_validated(polylines: Sequence[Polyline]) -> tuple[np.ndarray, np.nda
     return np.concatenate(pts, axis=0).astype(np.float64, copy=False), off, [pl.type for pl in polylines]
 
 
-def _cumsum_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
-    """np.cumsum over each consecutive group of `values` (group g has sizes[g] entries), restarted
-    per group and bit for bit the cumsum of the group alone (a padded grid's row cumsum adds in
-    order, like a 1-d cumsum; very uneven groups are summed one by one instead)."""
-    z = len(values)
-    if z == 0:
-        return np.zeros(0)
-    if len(sizes) == 1:  # one segment (the service's batches of one)
-        return np.cumsum(values)
-    first = np.cumsum(sizes) - sizes
-    width = int(sizes.max())
-    if len(sizes) * width > 8 * z + 4096:
-        return np.concatenate([np.cumsum(values[a:a + k]) for a, k in zip(first, sizes, strict=True)])
-    group = np.repeat(np.arange(len(sizes)), sizes)
-    col = np.arange(z) - first[group]
-    grid = np.zeros((len(sizes), width))
-    grid[group, col] = values
-    return np.cumsum(grid, axis=1)[group, col]
-
-
-def _segment_keys(offsets: np.ndarray, arc: np.ndarray, totals: np.ndarray, seg_of: np.ndarray,
-                  n_seg: int) -> tuple[np.ndarray, np.ndarray]:
-    """`polylines._global_keys` of each segment's own polylines, for many segments at once: per
-    point its segment-local key, per polyline its segment-local base (bit for bit)."""
-    if len(totals) == 0:
-        return np.zeros(len(arc)), np.zeros(0)
-    inclusive = _cumsum_per_group(totals + 1.0, np.bincount(seg_of, minlength=n_seg).astype(np.int64))
-    base = np.zeros(len(totals))
-    follows = np.zeros(len(totals), dtype=bool)
-    follows[1:] = seg_of[1:] == seg_of[:-1]  # not the first polyline of its segment: base = previous sum
-    base[follows] = inclusive[:-1][follows[1:]]
-    return arc + np.repeat(base, np.diff(offsets)), base
-
-
 def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
                 agent_xy_of: Sequence[np.ndarray], cfg: FeatureConfig) -> list[dict[str, np.ndarray]]:
     """Map inputs of many segments, the same arrays `_prepare` + the polyline poses give for each
-    segment alone: flattening, clipping, splitting, interval extraction and the polyline-frame
-    transform run once over all segments' polylines (each polyline against its own segment's
-    disk); only the per-segment arc-length interpolation (resampling, mid poses) loops."""
+    segment alone: flattening, clipping, splitting, resampling, interval extraction and the
+    polyline-frame transform run once over all segments' polylines (each polyline against its own
+    segment's disk), the point loops compiled (`polyline_kernels`); only the selection of the
+    nearest pieces, where a segment has more than `max_polylines`, runs per segment."""
     n_seg = len(polylines_of)
     seg_of_input = np.repeat(np.arange(n_seg), [len(p) for p in polylines_of])
     pts, off, types = _concat_validated([pl for polys in polylines_of for pl in polys])
     pts, off, parent = polyline_kernels.clip_to_disks(pts, off, origins[seg_of_input], cfg.map_radius_m)
     seg_of = seg_of_input[parent]  # segment of every clipped piece (non-decreasing)
     arc = polyline_kernels.segment_arc(pts, off, seg_of)
-    totals = polyline_lengths(pts, off, arc)
-    piece, lo, hi = split_intervals(totals, cfg.polyline_max_length_m)
-    q_bounds = np.searchsorted(seg_of, np.arange(n_seg + 1))  # clipped polylines of each segment
-    k_bounds = np.searchsorted(piece, q_bounds)  # their intervals
-    key, base = _segment_keys(off, arc, totals, seg_of, n_seg)
-    steps = np.linspace(0.0, 1.0, cfg.polyline_points)[None, :]
-    q_all = base[piece, None] + lo[:, None] + (hi - lo)[:, None] * steps  # as `resample_intervals`
-    kept, res_of = [], []
-    for s in range(n_seg):
-        q0, q1, k0, k1 = q_bounds[s], q_bounds[s + 1], k_bounds[s], k_bounds[s + 1]
-        p0, p1 = off[q0], off[q1]
-        keep = np.arange(k0, k1)
-        if k1 == k0:
-            kept.append(keep)
-            continue
-        # `resample_intervals` on the segment's own polylines (np.interp over its keys alone)
-        q, ks = q_all[k0:k1], key[p0:p1]
-        res = np.stack([np.interp(q, ks, pts[p0:p1, 0]), np.interp(q, ks, pts[p0:p1, 1])], axis=-1)
-        if k1 - k0 > cfg.max_polylines:  # as `_prepare`
-            sel = _nearest_polylines(res, agent_xy_of[s], origins[s], cfg.max_polylines)
-            keep, res = keep[sel], res[sel]
-        kept.append(keep)
-        res_of.append(res)
-    keep = np.concatenate(kept)
-    res_all = np.concatenate(res_of) if res_of else np.zeros((0, cfg.polyline_points, 2))
-    kept_pts, kept_off = polyline_kernels.interval_points(pts, off, piece[keep], lo[keep], hi[keep])
-    kept_seg = seg_of[piece[keep]]
-    kept_types = [types[t] for t in parent[piece[keep]].tolist()]
-    pts2, off2 = drop_repeated_points(kept_pts, kept_off)  # as _flatten would on the kept pieces
-    arc2 = polyline_kernels.segment_arc(pts2, off2, kept_seg)
-    totals2 = polyline_lengths(pts2, off2, arc2)
-    m_bounds = np.searchsorted(kept_seg, np.arange(n_seg + 1))
-    # `pose_at_middle` of every kept piece over its whole length, on its segment's own keys
-    key2, base2 = _segment_keys(off2, arc2, totals2, kept_seg, n_seg)
-    q_mid = base2 + 0.5 * (np.zeros(len(totals2)) + totals2)
-    x_mid, y_mid = np.zeros(len(q_mid)), np.zeros(len(q_mid))
-    i_mid = np.zeros(len(q_mid), dtype=np.int64)
-    for s in range(n_seg):
-        m0, m1 = m_bounds[s], m_bounds[s + 1]
-        if m1 == m0:
-            continue
-        p0, p1 = off2[m0], off2[m1]
-        ks, q = key2[p0:p1], q_mid[m0:m1]
-        x_mid[m0:m1], y_mid[m0:m1] = np.interp(q, ks, pts2[p0:p1, 0]), np.interp(q, ks, pts2[p0:p1, 1])
-        i_mid[m0:m1] = np.searchsorted(ks, q, side="right") - 1 + p0
-    first, last = off2[:-1], off2[1:] - 1
-    i_mid = np.clip(i_mid, first, np.maximum(first, last - 1))
-    j_mid = np.minimum(i_mid + 1, last)
+    steps = np.linspace(0.0, 1.0, cfg.polyline_points)
+    piece, lo, hi, res, k_bounds = polyline_kernels.resample_pieces(
+        pts, off, seg_of, arc, n_seg, cfg.polyline_max_length_m, steps)
+    crowded = np.flatnonzero(np.diff(k_bounds) > cfg.max_polylines)
+    if crowded.size:  # `_prepare`'s selection of the nearest pieces, in those segments only
+        keep = np.ones(len(piece), dtype=bool)
+        for s in crowded.tolist():
+            k0, k1 = k_bounds[s], k_bounds[s + 1]
+            keep[k0:k1] = False
+            keep[k0 + _nearest_polylines(res[k0:k1], agent_xy_of[s], origins[s], cfg.max_polylines)] = True
+        piece, lo, hi, res = piece[keep], lo[keep], hi[keep], res[keep]
+    kept_seg = seg_of[piece]
+    pts2, _off2, x_mid, y_mid, i_mid, j_mid, m_bounds = polyline_kernels.piece_middles(
+        pts, off, piece, lo, hi, kept_seg, n_seg)
     direction = np.where(j_mid > i_mid,
                          np.arctan2(pts2[j_mid, 1] - pts2[i_mid, 1], pts2[j_mid, 0] - pts2[i_mid, 0]), 0.0)
     pose_m = np.stack([x_mid, y_mid, direction], axis=-1)
-    map_points = to_local(res_all, pose_m)
+    map_points = to_local(res, pose_m)
     map_pose = np.concatenate([pose_m[:, :2] - origins[kept_seg], pose_m[:, 2:]], axis=-1)
-    map_attr = np.zeros((len(kept_types), MAP_ATTR_DIM))
-    map_attr[np.arange(len(kept_types)), [POLYLINE_TYPES.index(t) for t in kept_types]] = 1.0
+    map_attr = np.zeros((len(piece), MAP_ATTR_DIM))
+    map_attr[np.arange(len(piece)), [POLYLINE_TYPES.index(types[t]) for t in parent[piece].tolist()]] = 1.0
     return [
         {
             "map_points": map_points[m0:m1],
@@ -699,7 +632,7 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
             "map_attr": map_attr[m0:m1],
             "map_mask": np.ones(m1 - m0, dtype=bool),
         }
-        for m0, m1 in zip(m_bounds[:-1], m_bounds[1:], strict=True)
+        for m0, m1 in zip(m_bounds[:-1].tolist(), m_bounds[1:].tolist(), strict=True)
     ]
 
 

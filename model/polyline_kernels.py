@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from model.polylines import CLIP_MARGIN_M
-from risk_labels.jit import compiled
+from risk_labels.jit import compiled, inlined
 
 
 @compiled
@@ -150,16 +150,22 @@ def _interp_row(s, v, first, count, x):
     return slope * (x - s[jg]) + v[jg]
 
 
-@compiled
-def _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, fill):
-    """Counts (fill False) or writes (fill True) every interval's points."""
-    for z in range(len(points)):  # arc length from each polyline's start, summed point by point
+@inlined
+def _polyline_arc(points, offsets, s):
+    """Arc length from each polyline's start, summed point by point (the intervals' own keys)."""
+    for z in range(len(points)):
         s[z] = 0.0
     for q in range(len(offsets) - 1):
         acc = 0.0
         for z in range(offsets[q] + 1, offsets[q + 1]):
             acc += math.hypot(points[z, 0] - points[z - 1, 0], points[z, 1] - points[z - 1, 1])
             s[z] = acc
+
+
+@compiled
+def _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, fill):
+    """Counts (fill False) or writes (fill True) every interval's points, `s` the
+    `_polyline_arc` of the points."""
     xs, ys = points[:, 0], points[:, 1]
     for k in range(len(piece)):
         first, last = offsets[piece[k]], offsets[piece[k] + 1] - 1
@@ -187,6 +193,11 @@ def _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, fill):
             out_off[k + 1] = w
 
 
+@compiled
+def _arc_loop(points, offsets, s):
+    _polyline_arc(points, offsets, s)
+
+
 def interval_points(points: np.ndarray, offsets: np.ndarray, piece: np.ndarray, lo: np.ndarray,
                     hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`polylines.interval_points_flat`: the vertices of polyline piece[k] between arc lengths
@@ -200,10 +211,220 @@ def interval_points(points: np.ndarray, offsets: np.ndarray, piece: np.ndarray, 
                        (offsets[piece + 1] - offsets[piece]).min() < 1):
         raise IndexError("interval_points: a piece names a polyline that does not exist or is empty")
     s, out_off = np.empty(len(points)), np.zeros(len(piece) + 1, dtype=np.int64)
+    _arc_loop(points, offsets, s)
     _interval_loop(points, offsets, piece, lo, hi, s, out_off, np.empty((0, 2)), False)
     out = np.empty((int(out_off[-1]), 2))
     _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, True)
     return out, out_off
+
+
+@inlined
+def _after_last_at_most(s, first, count, x):
+    """First index in [first, first + count) whose key exceeds x (first + count if none), for
+    non-decreasing keys: `first + np.searchsorted(s[first:first + count], x, side="right")`."""
+    lo, hi = first, first + count
+    while lo < hi:
+        mid = lo + (hi - lo) // 2
+        if s[mid] <= x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@inlined
+def _last_at_most_from(s, first, count, x, guess):
+    """The last index in [first, first + count) whose key is <= x (first - 1 if none), for
+    non-decreasing keys, walking on from `guess` when its key is <= x (the queries of a piece
+    rise, so each walk is a step or two) and by binary search otherwise."""
+    if guess < first or guess >= first + count or not s[guess] <= x:
+        return _after_last_at_most(s, first, count, x) - 1
+    j, end = guess, first + count
+    while j + 1 < end and s[j + 1] <= x:
+        j += 1
+    return j
+
+
+@inlined
+def _interp_from(s, v, col, first, count, x, j):
+    """np.interp(x, s[first:first + count], v[first:first + count, col]) for non-decreasing keys s,
+    given j, the last index whose key is <= x (`_last_at_most_from`): numpy's binary search finds
+    the same interval, and this is its arithmetic after it, the same slope and the same NaN
+    fall-backs (one key: its value, even for x NaN)."""
+    last = first + count - 1
+    if count == 1:
+        return v[first, col]
+    if x != x:
+        return x
+    if x < s[first]:
+        return v[first, col]
+    if x > s[last]:
+        return v[last, col]
+    if j == last or s[j] == x:
+        return v[j, col]
+    slope = (v[j + 1, col] - v[j, col]) / (s[j + 1] - s[j])
+    out = slope * (x - s[j]) + v[j, col]
+    if out != out:
+        out = slope * (x - s[j + 1]) + v[j + 1, col]
+        if out != out and v[j, col] == v[j + 1, col]:
+            out = v[j, col]
+    return out
+
+
+@compiled
+def _interp_sorted(s, v, col, first, count, x):
+    """`_interp_from` with its own search (the tests' entry to the arithmetic)."""
+    return _interp_from(s, v, col, first, count, x, _after_last_at_most(s, first, count, x) - 1)
+
+
+@inlined
+def _lengths_and_keys(offsets, arc, seg_of, totals, base, keys):
+    """Per polyline its length (`polylines.polyline_lengths`) and the base of its segment-local
+    key (`features._segment_keys`: the running sum of length + 1 m over the segment's earlier
+    polylines, added in order), per point its key (arc + base)."""
+    acc = 0.0
+    for q in range(len(offsets) - 1):
+        p0, p1 = offsets[q], offsets[q + 1]
+        totals[q] = arc[p1 - 1] if p1 > p0 else 0.0
+        if q == 0 or seg_of[q] != seg_of[q - 1]:
+            acc = 0.0
+        base[q] = acc
+        acc += totals[q] + 1.0
+        for z in range(p0, p1):
+            keys[z] = arc[z] + base[q]
+
+
+@inlined
+def _group_bounds(group_of, n_groups, out):
+    """out[g] = first index i with group_of[i] >= g, for g in 0..n_groups (np.searchsorted)."""
+    i = 0
+    for g in range(n_groups + 1):
+        while i < len(group_of) and group_of[i] < g:
+            i += 1
+        out[g] = i
+
+
+@compiled
+def _resample_loop(points, offsets, seg_of, arc, n_seg, max_length, steps):
+    """The clipped polylines of many segments cut into pieces of at most max_length and every piece
+    resampled at `steps` (fractions of its length) on its segment's own arc-length keys."""
+    n_poly = len(offsets) - 1
+    totals, base, keys = np.empty(n_poly), np.empty(n_poly), np.empty(len(points))
+    _lengths_and_keys(offsets, arc, seg_of, totals, base, keys)
+    parts = np.empty(n_poly, np.int64)
+    for q in range(n_poly):  # `polylines.split_intervals`
+        c = np.ceil(totals[q] / max_length - 1e-9)
+        parts[q] = int(c) if c > 1.0 else 1
+    n_pieces = parts.sum()
+    piece, lo, hi = np.empty(n_pieces, np.int64), np.empty(n_pieces), np.empty(n_pieces)
+    k = 0
+    for q in range(n_poly):
+        n = parts[q]
+        step = totals[q] / n
+        for j in range(n):
+            piece[k], lo[k] = q, j * step
+            hi[k] = totals[q] if j == n - 1 else (j + 1) * step
+            k += 1
+    q_bounds, k_bounds = np.empty(n_seg + 1, np.int64), np.empty(n_seg + 1, np.int64)
+    _group_bounds(seg_of, n_seg, q_bounds)
+    for g in range(n_seg + 1):  # np.searchsorted(piece, q_bounds)
+        k_bounds[g] = _after_last_at_most(piece, 0, n_pieces, q_bounds[g] - 1)
+    res = np.empty((n_pieces, len(steps), 2))
+    for g in range(n_seg):
+        p0 = offsets[q_bounds[g]]
+        count = offsets[q_bounds[g + 1]] - p0
+        j = p0
+        for k in range(k_bounds[g], k_bounds[g + 1]):
+            start = base[piece[k]] + lo[k]
+            width = hi[k] - lo[k]
+            if k == k_bounds[g] or piece[k] != piece[k - 1]:
+                j = offsets[piece[k]]  # a new polyline: its first key is <= all its queries
+            for p in range(len(steps)):
+                x = start + width * steps[p]
+                j = _last_at_most_from(keys, p0, count, x, j)
+                res[k, p, 0] = _interp_from(keys, points, 0, p0, count, x, j)
+                res[k, p, 1] = _interp_from(keys, points, 1, p0, count, x, j)
+    return piece, lo, hi, res, k_bounds
+
+
+def resample_pieces(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray, arc: np.ndarray, n_seg: int,
+                    max_length: float, steps: np.ndarray):
+    """Clipped polylines (`clip_to_disks`, their `segment_arc`, `seg_of` each one's segment,
+    non-decreasing) -> (piece, lo, hi, res, k_bounds): `polylines.split_intervals` of their
+    lengths, each interval resampled at `steps` (P,) as `features._map_arrays` resamples it
+    (np.interp over its segment's keys), res (K, P, 2), and the pieces of segment g are
+    k_bounds[g]:k_bounds[g + 1]."""
+    points, offsets = _f64_points(points), _i64_offsets(offsets, len(points))
+    seg_of = np.ascontiguousarray(seg_of, dtype=np.int64)
+    if len(seg_of) != len(offsets) - 1 or len(arc) != len(points):
+        raise ValueError(f"resample_pieces: {len(seg_of)} segment indices and {len(arc)} arc lengths for "
+                         f"{len(offsets) - 1} polylines of {len(points)} points")
+    return _resample_loop(points, offsets, seg_of, np.ascontiguousarray(arc, dtype=np.float64), int(n_seg),
+                          float(max_length), np.ascontiguousarray(steps, dtype=np.float64))
+
+
+@compiled
+def _middle_loop(points, offsets, piece, lo, hi, kept_seg, n_seg):
+    """Every kept interval's points (`interval_points`, repeated points dropped), and where its
+    middle lies on its segment's keys: (x, y) and the indices of the points around it."""
+    s, cut_off = np.empty(len(points)), np.zeros(len(piece) + 1, np.int64)
+    _polyline_arc(points, offsets, s)
+    _interval_loop(points, offsets, piece, lo, hi, s, cut_off, np.empty((0, 2)), False)
+    cut = np.empty((cut_off[-1], 2))
+    _interval_loop(points, offsets, piece, lo, hi, s, cut_off, cut, True)
+    m_count = len(piece)
+    pts = np.empty_like(cut)  # `polylines.drop_repeated_points`
+    off = np.zeros(m_count + 1, np.int64)
+    w = 0
+    for m in range(m_count):
+        for z in range(cut_off[m], cut_off[m + 1]):
+            if z == cut_off[m] or cut[z, 0] != cut[z - 1, 0] or cut[z, 1] != cut[z - 1, 1]:
+                pts[w, 0], pts[w, 1] = cut[z, 0], cut[z, 1]
+                w += 1
+        off[m + 1] = w
+    pts = pts[:w].copy()
+    arc = np.zeros(w)
+    _segment_arc_loop(pts, off, kept_seg, arc)
+    totals, base, keys = np.empty(m_count), np.empty(m_count), np.empty(w)
+    _lengths_and_keys(off, arc, kept_seg, totals, base, keys)
+    m_bounds = np.empty(n_seg + 1, np.int64)
+    _group_bounds(kept_seg, n_seg, m_bounds)
+    x_mid, y_mid = np.empty(m_count), np.empty(m_count)
+    i_mid, j_mid = np.empty(m_count, np.int64), np.empty(m_count, np.int64)
+    for g in range(n_seg):
+        p0 = off[m_bounds[g]]
+        count = off[m_bounds[g + 1]] - p0
+        for m in range(m_bounds[g], m_bounds[g + 1]):
+            q = base[m] + 0.5 * (0.0 + totals[m])  # `pose_at_middle`'s 0.5 * (lo + hi) with lo = 0
+            first, last = off[m], off[m + 1] - 1
+            i = _last_at_most_from(keys, p0, count, q, first)  # np.searchsorted(side="right") - 1
+            x_mid[m] = _interp_from(keys, pts, 0, p0, count, q, i)
+            y_mid[m] = _interp_from(keys, pts, 1, p0, count, q, i)
+            i = i if i > first else first  # np.clip(i, first, max(first, last - 1))
+            top = last - 1 if last - 1 > first else first
+            i = i if i < top else top
+            i_mid[m], j_mid[m] = i, (i + 1 if i + 1 < last else last)
+    return pts, off, x_mid, y_mid, i_mid, j_mid, m_bounds
+
+
+def piece_middles(points: np.ndarray, offsets: np.ndarray, piece: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                  kept_seg: np.ndarray, n_seg: int):
+    """The kept pieces (piece[k], lo[k], hi[k]) of clipped polylines -> (points, offsets, x_mid,
+    y_mid, i_mid, j_mid, m_bounds): their points as `interval_points` then
+    `polylines.drop_repeated_points` give them, the middle of each (its segment's keys, as
+    `polylines.pose_at_middle` finds it) and the points on either side of it (the direction's),
+    and the pieces of segment g are m_bounds[g]:m_bounds[g + 1] (`kept_seg` non-decreasing)."""
+    points, offsets = _f64_points(points), _i64_offsets(offsets, len(points))
+    piece = np.ascontiguousarray(piece, dtype=np.int64)
+    lo, hi = np.ascontiguousarray(lo, dtype=np.float64), np.ascontiguousarray(hi, dtype=np.float64)
+    kept_seg = np.ascontiguousarray(kept_seg, dtype=np.int64)
+    if not len(piece) == len(lo) == len(hi) == len(kept_seg):
+        raise ValueError(f"piece_middles: {len(piece)} pieces, {len(lo)} starts, {len(hi)} ends, "
+                         f"{len(kept_seg)} segment indices")
+    if len(piece) and (piece.min() < 0 or piece.max() >= len(offsets) - 1 or
+                       (offsets[piece + 1] - offsets[piece]).min() < 1):
+        raise IndexError("piece_middles: a piece names a polyline that does not exist or is empty")
+    return _middle_loop(points, offsets, piece, lo, hi, kept_seg, int(n_seg))
 
 
 NEAR_TIE_REL = 1e-9  # squared distances this close to a polyline's least one get their exact hypot
@@ -276,4 +497,8 @@ def warm_up() -> None:
     cp, co, _ = clip_to_disks(pts, off, np.zeros((1, 2)), 20.0)
     segment_arc(cp, co, np.zeros(len(co) - 1, dtype=np.int64))
     interval_points(cp, co, np.array([0]), np.array([1.0]), np.array([5.0]))
+    arc = segment_arc(cp, co, np.zeros(len(co) - 1, dtype=np.int64))
+    piece, lo, hi, _res, _k = resample_pieces(cp, co, np.zeros(len(co) - 1, dtype=np.int64), arc, 1, 8.0,
+                                              np.linspace(0.0, 1.0, 3))
+    piece_middles(cp, co, piece, lo, hi, np.zeros(len(piece), dtype=np.int64), 1)
     nearest_gaps(np.zeros((1, 2, 2)), np.ones((1, 2)))

@@ -22,7 +22,6 @@ from model.features import (
     SegmentError,
     ValidatedSegment,
     _coordinates_ok,
-    _cumsum_per_group,
     _last_valid_index,
     _prepare,
     rotate,
@@ -445,6 +444,27 @@ def recording_windows(path: str) -> tuple:
     map_path = find_map(rec.scenario, Path(path), None)
     map_data = load_map(map_path) if map_path is not None else None
     return tuple(windows_from_recording(rec, {"risk": np.zeros_like(rec.x)}, FeatureConfig(), map_data))
+
+
+def _cumsum_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """np.cumsum over each consecutive group of `values` (group g has sizes[g] entries), restarted
+    per group and bit for bit the cumsum of the group alone (a padded grid's row cumsum adds in
+    order, like a 1-d cumsum; very uneven groups are summed one by one instead). The numpy form
+    of the running sums that `model.polyline_kernels` now adds in its loops."""
+    z = len(values)
+    if z == 0:
+        return np.zeros(0)
+    if len(sizes) == 1:  # one segment (the service's batches of one)
+        return np.cumsum(values)
+    first = np.cumsum(sizes) - sizes
+    width = int(sizes.max())
+    if len(sizes) * width > 8 * z + 4096:
+        return np.concatenate([np.cumsum(values[a:a + k]) for a, k in zip(first, sizes, strict=True)])
+    group = np.repeat(np.arange(len(sizes)), sizes)
+    col = np.arange(z) - first[group]
+    grid = np.zeros((len(sizes), width))
+    grid[group, col] = values
+    return np.cumsum(grid, axis=1)[group, col]
 
 
 def segment_arc_reference(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray,

@@ -816,7 +816,73 @@ def _assert_kernels_equal_numpy(pts, off, centres, radius, seg_of=None):
         got = K.interval_points(cp, co, piece, lo, hi)
         for g, r in zip(got, P.interval_points_flat(cp, co, piece, lo, hi), strict=True):
             assert np.array_equal(g, r)
+    _assert_piece_loops_equal_numpy(cp, co, seg_of, 3)
     return len(parent)
+
+
+def _segment_polylines(points, offsets, seg_of, g):
+    """Segment g's own polylines out of a flat set of many segments': (points, offsets, first index)."""
+    q0, q1 = np.searchsorted(seg_of, [g, g + 1])
+    return points[offsets[q0]:offsets[q1]], offsets[q0:q1 + 1] - offsets[q0], q0
+
+
+def _assert_piece_loops_equal_numpy(cp, co, seg_of, n_seg, max_length=7.0, n_points=CFG.polyline_points):
+    """resample_pieces and piece_middles over many segments at once == the numpy forms on each
+    segment's own polylines (split_intervals, resample_intervals, interval_points_flat,
+    drop_repeated_points, pose_at_middle), bit for bit."""
+    from model import polyline_kernels as K
+
+    arc = K.segment_arc(cp, co, seg_of)
+    piece, lo, hi, res, k_bounds = K.resample_pieces(cp, co, seg_of, arc, n_seg, max_length,
+                                                     np.linspace(0.0, 1.0, n_points))
+    keep = np.random.default_rng(len(piece)).random(len(piece)) < 0.7  # any subset may be kept
+    kept_seg = seg_of[piece[keep]]
+    pts2, off2, x_mid, y_mid, i_mid, j_mid, m_bounds = K.piece_middles(
+        cp, co, piece[keep], lo[keep], hi[keep], kept_seg, n_seg)
+    direction = np.where(j_mid > i_mid, np.arctan2(pts2[j_mid, 1] - pts2[i_mid, 1],
+                                                   pts2[j_mid, 0] - pts2[i_mid, 0]), 0.0)
+    for g in range(n_seg):
+        pts, off, q0 = _segment_polylines(cp, co, seg_of, g)
+        p_g, lo_g, hi_g = P.split_intervals(P.polyline_lengths(pts, off), max_length)
+        k0, k1 = k_bounds[g], k_bounds[g + 1]
+        assert np.array_equal(piece[k0:k1], p_g + q0) and np.array_equal(lo[k0:k1], lo_g)
+        assert np.array_equal(hi[k0:k1], hi_g)
+        assert np.array_equal(res[k0:k1], P.resample_intervals(pts, off, p_g, lo_g, hi_g, n_points))
+        sel = keep[k0:k1]
+        kept_pts, kept_off = P.drop_repeated_points(*P.interval_points_flat(pts, off, p_g[sel], lo_g[sel],
+                                                                             hi_g[sel]))
+        m0, m1 = m_bounds[g], m_bounds[g + 1]
+        assert np.array_equal(pts2[off2[m0]:off2[m1]], kept_pts)
+        assert np.array_equal(off2[m0:m1 + 1] - off2[m0], kept_off)
+        m = len(kept_off) - 1
+        want = P.pose_at_middle(kept_pts, kept_off, np.arange(m), np.zeros(m),
+                                P.polyline_lengths(kept_pts, kept_off))
+        assert np.array_equal(np.stack([x_mid[m0:m1], y_mid[m0:m1], direction[m0:m1]], axis=-1), want)
+
+
+def test_compiled_interp_and_search_equal_numpy_with_ties_and_out_of_range_points():
+    """The sorted-key interpolation and search inside the piece loops == np.interp and
+    np.searchsorted(side="right"), keys with runs of equal values, queries on, between and
+    outside the keys, and NaN."""
+    from model import polyline_kernels as K
+
+    rng = np.random.default_rng(41)
+    for trial in range(400):
+        n = int(rng.integers(1, 30))
+        keys = np.sort(np.round(rng.uniform(-5, 5, n), int(rng.integers(0, 3))))  # rounding makes ties
+        values = rng.normal(0, 10, (n, 2))
+        if trial % 4 == 0:
+            values[rng.integers(0, n, n // 2), 1] = values[0, 1]  # equal neighbours (flat steps)
+        queries = np.concatenate([keys, rng.uniform(-6, 6, 20), [np.nan, -np.inf, np.inf]])
+        lead = int(rng.integers(0, 3))  # the keys sit inside a longer array, from `lead`
+        s = np.concatenate([np.full(lead, -1e9), keys, np.full(2, 1e9)])
+        v = np.concatenate([np.zeros((lead, 2)), values, np.zeros((2, 2))])
+        for x in queries:
+            for col in (0, 1):
+                got, want = K._interp_sorted(s, v, col, lead, n, x), np.interp(x, keys, values[:, col])
+                assert got == want or (np.isnan(got) and np.isnan(want)), (trial, x, col)
+            if not np.isnan(x):
+                assert K._after_last_at_most(s, lead, n, x) == lead + np.searchsorted(keys, x, side="right")
 
 
 @pytest.mark.parametrize("seed", [0, 1])
