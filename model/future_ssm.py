@@ -23,7 +23,7 @@ import dataclasses
 
 import numpy as np
 
-from model.future_kernels import expand_tracks
+from model.future_kernels import expand_tracks, segment_measures
 from risk_labels.conflict_rule import ConflictConfig, WindowTracks, pair_frame_ttc, pair_pet
 
 MIN_HEADING_SPEED = 0.5  # m/s, below this a predicted step keeps the previous heading
@@ -171,37 +171,13 @@ def future_ssm_batch(items, dt: float, cfg: ConflictConfig | None = None) -> lis
 
 
 def _segment_measures(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt) -> FutureSSM:
-    """One segment's measures from its pair-mode TTC (K P, F) and conflict flags (mode-major)."""
-    k_modes, n_pairs = probs.size, a.size
-    conflict_km = conflict.reshape(k_modes, n_pairs)
-    inv = np.where(np.isfinite(min_ttc), 1.0 / np.maximum(min_ttc, MIN_TTC_S), 0.0)
-    inv_km = inv.reshape(k_modes, n_pairs)
-    mode_conflict = conflict_km.any(1)
-    agent_conflict = np.zeros(n_seg)
-    if mode_conflict.any():
-        # in_mode[k, q]: agent q (index among `agents`) is in a conflicting pair of mode k; the
-        # probabilities add mode by mode in increasing k, as a loop over the conflicting modes would
-        k_idx, p_idx = np.nonzero(conflict_km)
-        in_mode = np.zeros((k_modes, agents.size), bool)
-        in_mode[k_idx, a[p_idx]] = True
-        in_mode[k_idx, b[p_idx]] = True
-        total = np.zeros(agents.size)
-        for k in np.flatnonzero(mode_conflict).tolist():
-            total[in_mode[k]] += probs[k]
-        agent_conflict[agents] = total
-    # each pair's explaining mode: likeliest conflicting one, else likeliest closing one
-    closing = np.isfinite(min_ttc.reshape(k_modes, n_pairs))
-    weight = np.where(conflict_km, probs[:, None] + 1.0, np.where(closing, probs[:, None], -1.0))
-    best_mode = np.argmax(weight, axis=0)  # (P,)
-    best_rows = best_mode * n_pairs + np.arange(n_pairs)
-    peak = (np.argmin(ttc[best_rows], axis=1) + 1) * dt
-    peak = np.where(closing[best_mode, np.arange(n_pairs)], peak, np.nan)
+    """One segment's measures from its pair-mode TTC (K P, F) and conflict flags (mode-major), in a
+    compiled loop (`future_kernels.segment_measures`; its numpy form is
+    `tests/fast_path_reference.segment_measures_reference`)."""
+    (conflict_probability, inv_ttc, agent_conflict, pair_a, pair_b, pair_conflict, pair_inv_ttc,
+     peak) = segment_measures(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt, MIN_TTC_S)
     return FutureSSM(
-        conflict_probability=float(probs[mode_conflict].sum()),
-        inv_ttc=float((probs * inv_km.max(1)).sum()),
-        agent_conflict=agent_conflict,
-        pair_a=agents[a], pair_b=agents[b],
-        pair_conflict=(probs[:, None] * conflict_km).sum(0),
-        pair_inv_ttc=(probs[:, None] * inv_km).sum(0),
-        pair_peak_t_s=peak.astype(np.float64),
+        conflict_probability=conflict_probability, inv_ttc=inv_ttc, agent_conflict=agent_conflict,
+        pair_a=pair_a, pair_b=pair_b, pair_conflict=pair_conflict, pair_inv_ttc=pair_inv_ttc,
+        pair_peak_t_s=peak,
     )

@@ -323,3 +323,42 @@ def test_compiled_future_tracks_refuse_shapes_they_would_read_past():
     with pytest.raises(ValueError, match="history states"):
         expand_tracks({**hist, "vy": np.zeros((2, 2))}, np.ones((2, 3), bool), np.zeros((2, 1, 4, 2)), 0.1,
                       0.5)
+
+
+def test_pairwise_sum_adds_as_numpy_sums():
+    """numpy adds float arrays pairwise (8 partial sums per block of 128): the compiled sum that the
+    measures use must round as np.sum does, at every length around the block edges."""
+    from model.future_kernels import pairwise_sum
+
+    rng = np.random.default_rng(3)
+    for n in list(range(0, 40)) + [127, 128, 129, 255, 256, 257, 1000, 4099]:
+        a = rng.normal(0, 1, n + 3) * 10.0 ** rng.integers(-8, 8, n + 3)  # magnitudes that round
+        assert pairwise_sum(a, 3, n) == np.sum(a[3:]), n
+
+
+@pytest.mark.parametrize("k_modes", [1, 6, 12, 20])
+def test_compiled_segment_measures_equal_the_numpy_form(k_modes):
+    """The per-segment measures from random pair-mode TTC grids (closing and not, TTC ties, NaN
+    frames, conflicts in some modes, equally likely modes) == their numpy form, bit for bit, also past 8 modes, where a
+    whole-array sum is pairwise and a sum over modes is not."""
+    from fast_path_reference import segment_measures_reference
+
+    from model.future_ssm import _segment_measures
+
+    rng = np.random.default_rng(k_modes)
+    for trial in range(60):
+        n_agents = int(rng.integers(2, 9))
+        agents = np.sort(rng.choice(n_agents + 3, n_agents, replace=False))
+        a, b = np.triu_indices(n_agents, k=1)
+        rows = k_modes * len(a)
+        ttc = np.round(rng.uniform(0.0, 6.0, (rows, 30)), 1)  # rounded: equal minima at several frames
+        ttc[rng.random((rows, 30)) < 0.5] = np.inf
+        if trial % 5 == 0:
+            ttc[rng.random((rows, 30)) < 0.02] = np.nan
+        min_ttc = ttc.min(axis=1)
+        conflict = (min_ttc <= 2.0) & (rng.random(rows) < 0.5)
+        probs = rng.dirichlet(np.ones(k_modes)) if trial % 4 else np.full(k_modes, 1.0 / k_modes)  # ties
+        got = _segment_measures(n_agents + 3, agents, probs, a, b, ttc, min_ttc, conflict, DT)
+        want = segment_measures_reference(n_agents + 3, agents, probs, a, b, ttc, min_ttc, conflict, DT)
+        _assert_same_ssm(got, want)
+        assert type(got.conflict_probability) is float and type(got.inv_ttc) is float
