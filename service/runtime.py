@@ -281,11 +281,12 @@ class NonFiniteOutput(ValueError):
 
 
 def _all_finite(result: dict[str, Any]) -> bool:
+    """Score, and every agent's risk, trajectories and probabilities finite: one check over all of
+    them flattened together (a check per array was a tenth of the decoding at batch 4)."""
     if not np.isfinite(result["score"]):
         return False
-    return all(
-        np.isfinite(a["risk"]).all()
-        and np.isfinite(a["trajectories"]).all()
-        and np.isfinite(a["probabilities"]).all()
-        for a in result["agents"]
-    )
+    agents = result["agents"]
+    if not agents:
+        return True
+    parts = [a[name] for a in agents for name in ("risk", "trajectories", "probabilities")]
+    return bool(np.isfinite(np.concatenate(parts, axis=None)).all())

@@ -339,8 +339,8 @@ def test_pairwise_sum_adds_as_numpy_sums():
 @pytest.mark.parametrize("k_modes", [1, 6, 12, 20])
 def test_compiled_segment_measures_equal_the_numpy_form(k_modes):
     """The per-segment measures from random pair-mode TTC grids (closing and not, TTC ties, NaN
-    frames, conflicts in some modes, equally likely modes) == their numpy form, bit for bit, also past 8 modes, where a
-    whole-array sum is pairwise and a sum over modes is not."""
+    frames, conflicts in some modes, equally likely modes) == their numpy form, bit for bit, also
+    past 8 modes, where a whole-array sum is pairwise and a sum over modes is not."""
     from fast_path_reference import segment_measures_reference
 
     from model.future_ssm import _segment_measures

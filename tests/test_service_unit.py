@@ -134,6 +134,29 @@ def test_padded_bucketed_scoring_equals_unpadded_direct_call(test_model):
             np.testing.assert_allclose(a["probabilities"], b["probabilities"], rtol=1e-6)
 
 
+@pytest.mark.parametrize("output,where", [("traj", (1, 0, 2, 5, 1)), ("risk", (1, 1, 0, 3)),
+                                          ("mode_logits", (1, 4)), ("traj", (1, 0, 0, 0, 0))])
+def test_a_segment_the_network_answers_with_nan_or_inf_is_refused_alone(test_model, output, where):
+    """One non-finite value in one segment's outputs makes that segment a NonFiniteOutput (answered
+    as an internal error) and leaves the others as they were; padding rows do not count."""
+    from service.runtime import NonFiniteOutput
+
+    rt = ModelRuntime(test_model, providers=("CPUExecutionProvider",))
+    _, segs = _segments(3)
+    frames, outputs = rt.forward(segs)
+    clean = rt.decode(frames, {k: v.copy() for k, v in outputs.items()}, 6)
+    for value in (np.nan, np.inf):
+        spoilt = {k: v.copy() for k, v in outputs.items()}
+        spoilt[output][where] = value
+        got = rt.decode(frames, spoilt, 6)
+        assert isinstance(got[1], NonFiniteOutput) and segs[1].id in str(got[1])
+        for i in (0, 2):
+            assert got[i]["score"] == clean[i]["score"]
+    padded = {k: v.copy() for k, v in outputs.items()}
+    padded["traj"][0, frames[0].num_agents:] = np.nan  # rows past the real agents are not answered
+    assert all(isinstance(r, dict) for r in rt.decode(frames, padded, 6))
+
+
 def test_io_binding_gives_the_plain_run_outputs(test_model):
     """The IO-binding path (the default on a GPU provider) returns exactly what session.run returns;
     on the CPU provider `auto` leaves it off. (Checked here on the CPU: no GPU in CI.)"""
