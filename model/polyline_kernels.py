@@ -1,6 +1,7 @@
 """Compiled (numba) forms of the map-feature steps that touch every point a segment sends:
-dropping repeated points and clipping to the disk, arc lengths, cutting interval pieces, and the
-distance from every resampled polyline to the agents (which polylines a full map keeps).
+dropping repeated points and clipping to the disk, arc lengths, cutting polylines into pieces and
+resampling them, cutting the kept pieces out with their middle poses' points, and the distance
+from every resampled polyline to the agents (which polylines a full map keeps).
 
 Why compiled: a segment's map arrives as tens of thousands of points, most of them outside the
 disk, and the service builds features for batches of one or two segments. The vectorised forms
@@ -8,9 +9,11 @@ in `model.polylines` make a few dozen numpy passes over all points (each a tempo
 pay a fixed cost per call; a loop touches each point once and releases the GIL.
 
 Each loop repeats the arithmetic of the vectorised form it replaces, operation for operation
-(IEEE double, no fast-math), so results are equal bit for bit; `tests/test_features.py` checks
-them against those forms, which stay in `model.polylines` as the reference (and as the per-segment
-path of `prepare_polylines`).
+(IEEE double, no fast-math; np.interp's interval search and slope, numpy's order of additions),
+so results are equal bit for bit; `tests/test_features.py` checks them against those forms,
+which stay in `model.polylines` as the reference (and as the per-segment path of
+`prepare_polylines`). Trigonometry stays in numpy (its SIMD sin / cos / arctan2 and the C
+library's, which a loop would call, may differ in the last bit).
 """
 
 from __future__ import annotations
