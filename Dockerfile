@@ -21,9 +21,11 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PATH=/opt/venv/bin:$PATH \
     PYTHONPATH=/app \
     RISKSCREEN_HOST=0.0.0.0 \
-    NUMBA_CACHE_DIR=/tmp/numba-cache
-# NUMBA_CACHE_DIR: the non-root user cannot write next to the code; numba compiles the pair
-# loops (risk_labels/pair_kernels.py) there once per container, during warm-up, not per request
+    NUMBA_CACHE_DIR=/opt/numba-cache
+# NUMBA_CACHE_DIR: the non-root user cannot write next to the code. The compiled loops are
+# built into it below (python -m service.precompile), so a container loads them (about 2 s)
+# instead of compiling them at every start (about 30 s); on a CPU unlike the build machine's,
+# numba compiles them again there, once per container, during warm-up, not per request
 
 # CUDA base images have no Python 3.11: install it there (python:3.11-slim already has it)
 RUN command -v python3.11 >/dev/null 2>&1 || (apt-get update \
@@ -51,6 +53,8 @@ RUN python -m service.grpc_stubs
 RUN python -m pip uninstall -y grpcio-tools
 
 RUN useradd --system --uid 10001 --no-create-home riskscreen
+RUN python -m service.precompile
+RUN chown -R riskscreen /opt/numba-cache
 USER riskscreen
 
 EXPOSE 8000 50051

@@ -71,7 +71,7 @@ def _warm_up(runtime: Any, model_process: Any, warm: bool) -> None:
     session), and with `warm` run every shape bucket and compiled loop once: the model's (with
     a model process, this worker's session for batches of one only), the gRPC reader's, the
     JSON body reader's and the JSON body scan's."""
-    from service import json_read, json_scan, wire_read
+    from service import precompile
 
     if model_process is not None:
         model_process.start()
@@ -80,10 +80,8 @@ def _warm_up(runtime: Any, model_process: Any, warm: bool) -> None:
             runtime.warm_up(batch_sizes=(1,))
     elif warm:
         runtime.warm_up()
-    if warm:
-        wire_read.warm_up()
-        json_read.warm_up()
-        json_scan.warm_up()
+    if warm:  # the readers' loops, and the model's where a model process ran them elsewhere
+        precompile.compile_all()
 
 
 def runtime_options(cfg: ServiceConfig) -> dict[str, Any]:
