@@ -150,6 +150,12 @@ def _measures_loop(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt, min_t
     pair, where numpy's reduction runs along the modes and adds pairwise (`pairwise_sum`, as the
     whole-array sums); the first maximum / minimum as argmax / argmin take it (NaN first)."""
     k_n, p_n, a_n = probs.size, a.size, agents.size
+    for q in range(a_n):  # the loops below index without bounds checks
+        if agents[q] < 0 or agents[q] >= n_seg:
+            raise IndexError("segment_measures: an agent index lies outside the segment")
+    for p in range(p_n):
+        if a[p] < 0 or a[p] >= a_n or b[p] < 0 or b[p] >= a_n:
+            raise IndexError("segment_measures: a pair names an agent outside `agents`")
     inv = np.empty(k_n * p_n)
     mode_conflict = np.zeros(k_n, np.bool_)
     for r in range(k_n * p_n):

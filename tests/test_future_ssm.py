@@ -362,3 +362,17 @@ def test_compiled_segment_measures_equal_the_numpy_form(k_modes):
         want = segment_measures_reference(n_agents + 3, agents, probs, a, b, ttc, min_ttc, conflict, DT)
         _assert_same_ssm(got, want)
         assert type(got.conflict_probability) is float and type(got.inv_ttc) is float
+
+
+def test_compiled_segment_measures_refuse_indices_they_would_read_past():
+    from model.future_kernels import segment_measures
+
+    ok = dict(n_seg=3, agents=np.array([0, 2]), probs=np.ones(1), a=np.array([0]), b=np.array([1]),
+              ttc=np.ones((1, 4)), min_ttc=np.ones(1), conflict=np.ones(1, bool), dt=0.1, min_ttc_s=0.1)
+    assert segment_measures(**ok)[3].tolist() == [0]
+    with pytest.raises(IndexError, match="outside the segment"):
+        segment_measures(**{**ok, "agents": np.array([0, 3])})
+    with pytest.raises(IndexError, match="outside `agents`"):
+        segment_measures(**{**ok, "b": np.array([2])})
+    with pytest.raises(ValueError, match="modes"):
+        segment_measures(**{**ok, "ttc": np.ones((2, 4))})
