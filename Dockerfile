@@ -53,9 +53,10 @@ RUN python -m service.grpc_stubs
 RUN python -m pip uninstall -y grpcio-tools
 
 RUN useradd --system --uid 10001 --no-create-home riskscreen
-RUN python -m service.precompile
-RUN chown -R riskscreen /opt/numba-cache
+RUN mkdir -p /opt/numba-cache && chown riskscreen /opt/numba-cache
 USER riskscreen
+# as the service user, so that it can add to the cache where its CPU differs from the build's
+RUN python -m service.precompile
 
 EXPOSE 8000 50051
 HEALTHCHECK --interval=15s --timeout=3s --start-period=120s --retries=3 \

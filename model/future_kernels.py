@@ -148,7 +148,7 @@ def _measures_loop(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt, min_t
     """`future_ssm._segment_measures`' arithmetic, element by element in numpy's order: sums over
     modes (axis 0 of the (K, P) grids) in order, as numpy adds row after row, except for a single
     pair, where numpy's reduction runs along the modes and adds pairwise (`pairwise_sum`, as the
-    whole-array sums); the first maximum / minimum as argmax / argmin take it (NaN first)."""
+    whole-array sums); the first maximum / minimum as argmax / argmin take it (a NaN first)."""
     k_n, p_n, a_n = probs.size, a.size, agents.size
     for q in range(a_n):  # the loops below index without bounds checks
         if agents[q] < 0 or agents[q] >= n_seg:
@@ -181,14 +181,14 @@ def _measures_loop(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt, min_t
     pair_conflict, pair_inv, peak = np.empty(p_n), np.empty(p_n), np.empty(p_n)
     c_terms, i_terms = np.empty(k_n), np.empty(k_n)
     for p in range(p_n):
-        best, best_w = 0, -math.inf
+        best, best_w, best_nan = 0, -math.inf, False
         acc_c = acc_i = 0.0
         for k in range(k_n):
             r = k * p_n + p
             closing = np.isfinite(min_ttc[r])
             w = probs[k] + 1.0 if conflict[r] else (probs[k] if closing else -1.0)
-            if w > best_w or k == 0:  # np.argmax: the first largest
-                best, best_w = k, w
+            if not best_nan and (w != w or w > best_w or k == 0):  # np.argmax: the first largest or NaN
+                best, best_w, best_nan = k, w, w != w
             c_terms[k], i_terms[k] = probs[k] * (1.0 if conflict[r] else 0.0), probs[k] * inv[r]
             acc_c, acc_i = (c_terms[k], i_terms[k]) if k == 0 else (acc_c + c_terms[k], acc_i + i_terms[k])
         if p_n == 1:  # a (K, 1) grid: numpy's sum over modes runs along the contiguous axis, pairwise
@@ -232,7 +232,7 @@ def segment_measures(n_seg: int, agents: np.ndarray, probs: np.ndarray, a: np.nd
     (P >= 1,) indices into `agents`, `ttc` (K P, F) mode-major, `min_ttc` and `conflict` (K P,)."""
     k_n, p_n = np.asarray(probs).size, np.asarray(a).size
     ttc = np.ascontiguousarray(ttc, dtype=np.float64)
-    if p_n < 1 or ttc.ndim != 2 or ttc.shape[0] != k_n * p_n or ttc.shape[1] < 1 or (
+    if k_n < 1 or p_n < 1 or ttc.ndim != 2 or ttc.shape[0] != k_n * p_n or ttc.shape[1] < 1 or (
             np.shape(min_ttc) != (k_n * p_n,) or np.shape(conflict) != (k_n * p_n,) or np.shape(b) != (p_n,)):
         raise ValueError(f"segment_measures: {k_n} modes and {p_n} pairs, ttc {ttc.shape}, min_ttc "
                          f"{np.shape(min_ttc)}, conflict {np.shape(conflict)}, b {np.shape(b)}")

@@ -239,7 +239,7 @@ def _after_last_at_most(s, first, count, x):
 def _last_at_most_from(s, first, count, x, guess):
     """The last index in [first, first + count) whose key is <= x (first - 1 if none), for
     non-decreasing keys, walking on from `guess` when its key is <= x (the queries of a piece
-    rise, so each walk is a step or two) and by binary search otherwise."""
+    rise, so the walks over a piece cross its points about once) and by binary search otherwise."""
     if guess < first or guess >= first + count or not s[guess] <= x:
         return _after_last_at_most(s, first, count, x) - 1
     j, end = guess, first + count
@@ -283,8 +283,8 @@ def _interp_sorted(s, v, col, first, count, x):
 @inlined
 def _lengths_and_keys(offsets, arc, seg_of, totals, base, keys):
     """Per polyline its length (`polylines.polyline_lengths`) and the base of its segment-local
-    key (`features._segment_keys`: the running sum of length + 1 m over the segment's earlier
-    polylines, added in order), per point its key (arc + base)."""
+    key (as `polylines._global_keys` on the segment's own polylines: the running sum of length +
+    1 m over the segment's earlier polylines, added in order), per point its key (arc + base)."""
     acc = 0.0
     for q in range(len(offsets) - 1):
         p0, p1 = offsets[q], offsets[q + 1]
@@ -354,10 +354,13 @@ def resample_pieces(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray,
                     max_length: float, steps: np.ndarray):
     """Clipped polylines (`clip_to_disks`, their `segment_arc`, `seg_of` each one's segment,
     non-decreasing) -> (piece, lo, hi, res, k_bounds): `polylines.split_intervals` of their
-    lengths, each interval resampled at `steps` (P,) as `features._map_arrays` resamples it
-    (np.interp over its segment's keys), res (K, P, 2), and the pieces of segment g are
-    k_bounds[g]:k_bounds[g + 1]."""
+    lengths, each interval resampled at `steps` (P,) as `polylines.resample_intervals` resamples
+    it on the segment's own polylines (np.interp over the segment's keys), res (K, P, 2), and the
+    pieces of segment g are k_bounds[g]:k_bounds[g + 1]. Empty polylines are refused (clipping
+    never makes one; the loop would read past their segment's points)."""
     points, offsets = _f64_points(points), _i64_offsets(offsets, len(points))
+    if len(offsets) > 1 and (offsets[1:] == offsets[:-1]).any():
+        raise ValueError("resample_pieces: an empty polyline (clipped polylines have >= 2 points)")
     seg_of = np.ascontiguousarray(seg_of, dtype=np.int64)
     if len(seg_of) != len(offsets) - 1 or len(arc) != len(points):
         raise ValueError(f"resample_pieces: {len(seg_of)} segment indices and {len(arc)} arc lengths for "

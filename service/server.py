@@ -80,7 +80,7 @@ def _warm_up(runtime: Any, model_process: Any, warm: bool) -> None:
             runtime.warm_up(batch_sizes=(1,))
     elif warm:
         runtime.warm_up()
-    if warm:  # the readers' loops, and the model's where a model process ran them elsewhere
+    if warm:  # the readers' loops (the model's are compiled already: runtime.warm_up ran them)
         precompile.compile_all()
 
 

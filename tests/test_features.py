@@ -936,6 +936,12 @@ def test_compiled_map_loops_refuse_arrays_they_would_read_past():
         K.interval_points(pts, np.array([0, 4]), np.array([1]), np.array([0.0]), np.array([1.0]))
     with pytest.raises(IndexError):
         K.interval_points(pts, np.array([0, 0, 4]), np.array([0]), np.array([0.0]), np.array([1.0]))
+    with pytest.raises(ValueError, match="empty polyline"):
+        K.resample_pieces(pts, np.array([0, 4, 4]), np.zeros(2, dtype=np.int64), np.zeros(4), 1, 8.0,
+                          np.linspace(0.0, 1.0, 3))
+    with pytest.raises(IndexError):
+        K.piece_middles(pts, np.array([0, 0, 4]), np.array([0]), np.array([0.0]), np.array([1.0]),
+                        np.zeros(1, dtype=np.int64), 1)
 
 
 def test_compiled_nearest_gaps_equal_the_numpy_grid():

@@ -358,6 +358,8 @@ def test_compiled_segment_measures_equal_the_numpy_form(k_modes):
         min_ttc = ttc.min(axis=1)
         conflict = (min_ttc <= 2.0) & (rng.random(rows) < 0.5)
         probs = rng.dirichlet(np.ones(k_modes)) if trial % 4 else np.full(k_modes, 1.0 / k_modes)  # ties
+        if trial % 9 == 4 and k_modes > 1:
+            probs[1:] = np.nan  # argmax takes the first NaN
         got = _segment_measures(n_agents + 3, agents, probs, a, b, ttc, min_ttc, conflict, DT)
         want = segment_measures_reference(n_agents + 3, agents, probs, a, b, ttc, min_ttc, conflict, DT)
         _assert_same_ssm(got, want)
@@ -376,3 +378,6 @@ def test_compiled_segment_measures_refuse_indices_they_would_read_past():
         segment_measures(**{**ok, "b": np.array([2])})
     with pytest.raises(ValueError, match="modes"):
         segment_measures(**{**ok, "ttc": np.ones((2, 4))})
+    with pytest.raises(ValueError, match="0 modes"):
+        segment_measures(**{**ok, "probs": np.ones(0), "ttc": np.ones((0, 4)), "min_ttc": np.ones(0),
+                            "conflict": np.ones(0, bool)})
