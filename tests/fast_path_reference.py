@@ -210,14 +210,15 @@ def future_ssm_batch_reference(items, dt: float, cfg: ConflictConfig | None = No
     start = 0
     for s, n_seg, agents, probs, a, b, _mode, ra, _rb in jobs:
         stop = start + ra.size
-        out[s] = _segment_measures_reference(n_seg, agents, probs, a, b, ttc[start:stop], min_ttc[start:stop],
+        out[s] = segment_measures_reference(n_seg, agents, probs, a, b, ttc[start:stop], min_ttc[start:stop],
                                    conflict[start:stop], dt)
         start = stop
     return out  # type: ignore[return-value]
 
 
-def _segment_measures_reference(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt) -> FutureSSM:
-    """One segment's measures from its pair-mode TTC (K P, F) and conflict flags (mode-major)."""
+def segment_measures_reference(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt) -> FutureSSM:
+    """One segment's measures from its pair-mode TTC (K P, F) and conflict flags (mode-major), in
+    numpy (the oracle of the compiled `model.future_kernels.segment_measures`)."""
     k_modes, n_pairs = probs.size, a.size
     conflict_km = conflict.reshape(k_modes, n_pairs)
     inv = np.where(np.isfinite(min_ttc), 1.0 / np.maximum(min_ttc, MIN_TTC_S), 0.0)
@@ -482,41 +483,3 @@ def segment_arc_reference(points: np.ndarray, offsets: np.ndarray, seg_of: np.nd
     d[starts] = 0.0
     c = _cumsum_per_group(d, np.bincount(seg_of, weights=counts, minlength=n_seg).astype(np.int64))
     return c - np.repeat(c[starts], counts[counts > 0])
-
-
-def segment_measures_reference(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt) -> FutureSSM:
-    """`model.future_ssm._segment_measures` as it was in numpy (now the compiled
-    `model.future_kernels.segment_measures`)."""
-    k_modes, n_pairs = probs.size, a.size
-    conflict_km = conflict.reshape(k_modes, n_pairs)
-    inv = np.where(np.isfinite(min_ttc), 1.0 / np.maximum(min_ttc, MIN_TTC_S), 0.0)
-    inv_km = inv.reshape(k_modes, n_pairs)
-    mode_conflict = conflict_km.any(1)
-    agent_conflict = np.zeros(n_seg)
-    if mode_conflict.any():
-        # in_mode[k, q]: agent q (index among `agents`) is in a conflicting pair of mode k; the
-        # probabilities add mode by mode in increasing k, as a loop over the conflicting modes would
-        k_idx, p_idx = np.nonzero(conflict_km)
-        in_mode = np.zeros((k_modes, agents.size), bool)
-        in_mode[k_idx, a[p_idx]] = True
-        in_mode[k_idx, b[p_idx]] = True
-        total = np.zeros(agents.size)
-        for k in np.flatnonzero(mode_conflict).tolist():
-            total[in_mode[k]] += probs[k]
-        agent_conflict[agents] = total
-    # each pair's explaining mode: likeliest conflicting one, else likeliest closing one
-    closing = np.isfinite(min_ttc.reshape(k_modes, n_pairs))
-    weight = np.where(conflict_km, probs[:, None] + 1.0, np.where(closing, probs[:, None], -1.0))
-    best_mode = np.argmax(weight, axis=0)  # (P,)
-    best_rows = best_mode * n_pairs + np.arange(n_pairs)
-    peak = (np.argmin(ttc[best_rows], axis=1) + 1) * dt
-    peak = np.where(closing[best_mode, np.arange(n_pairs)], peak, np.nan)
-    return FutureSSM(
-        conflict_probability=float(probs[mode_conflict].sum()),
-        inv_ttc=float((probs * inv_km.max(1)).sum()),
-        agent_conflict=agent_conflict,
-        pair_a=agents[a], pair_b=agents[b],
-        pair_conflict=(probs[:, None] * conflict_km).sum(0),
-        pair_inv_ttc=(probs[:, None] * inv_km).sum(0),
-        pair_peak_t_s=peak.astype(np.float64),
-    )
