@@ -274,12 +274,6 @@ def _interp_from(s, v, col, first, count, x, j):
     return out
 
 
-@compiled
-def _interp_sorted(s, v, col, first, count, x):
-    """`_interp_from` with its own search (the tests' entry to the arithmetic)."""
-    return _interp_from(s, v, col, first, count, x, _after_last_at_most(s, first, count, x) - 1)
-
-
 @inlined
 def _lengths_and_keys(offsets, arc, seg_of, totals, base, keys):
     """Per polyline its length (`polylines.polyline_lengths`) and the base of its segment-local

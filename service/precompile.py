@@ -11,16 +11,22 @@ from __future__ import annotations
 import time
 
 
-def compile_all() -> None:
-    """The feature builder's, the decoder's and the label rule's loops, then the gRPC reader's, the
-    JSON body reader's and the JSON body scan's."""
+def compile_readers() -> None:
+    """The request readers' loops: the gRPC reader's, the JSON body reader's and the JSON body
+    scan's (the model's are `runtime.compile_loops`, which `ModelRuntime.warm_up` runs)."""
     from service import json_read, json_scan, wire_read
-    from service.runtime import compile_loops
 
-    compile_loops()
     wire_read.warm_up()
     json_read.warm_up()
     json_scan.warm_up()
+
+
+def compile_all() -> None:
+    """The feature builder's, the decoder's and the label rule's loops, then the readers'."""
+    from service.runtime import compile_loops
+
+    compile_loops()
+    compile_readers()
 
 
 def main() -> None:

@@ -80,8 +80,8 @@ def _warm_up(runtime: Any, model_process: Any, warm: bool) -> None:
             runtime.warm_up(batch_sizes=(1,))
     elif warm:
         runtime.warm_up()
-    if warm:  # the readers' loops (the model's are compiled already: runtime.warm_up ran them)
-        precompile.compile_all()
+    if warm:  # the model's loops ran in runtime.warm_up
+        precompile.compile_readers()
 
 
 def runtime_options(cfg: ServiceConfig) -> dict[str, Any]:

@@ -879,7 +879,8 @@ def test_compiled_interp_and_search_equal_numpy_with_ties_and_out_of_range_point
         v = np.concatenate([np.zeros((lead, 2)), values, np.zeros((2, 2))])
         for x in queries:
             for col in (0, 1):
-                got, want = K._interp_sorted(s, v, col, lead, n, x), np.interp(x, keys, values[:, col])
+                j = K._after_last_at_most(s, lead, n, x) - 1
+                got, want = K._interp_from(s, v, col, lead, n, x, j), np.interp(x, keys, values[:, col])
                 assert got == want or (np.isnan(got) and np.isnan(want)), (trial, x, col)
             if not np.isnan(x):
                 assert K._after_last_at_most(s, lead, n, x) == lead + np.searchsorted(keys, x, side="right")
