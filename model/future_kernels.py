@@ -19,7 +19,7 @@ import numpy as np
 from risk_labels.jit import compiled, inlined
 
 
-@compiled
+@compiled(release_gil=False)
 def _states_loop(hx, hy, hvx, hvy, hvalid, xy, dt, x, y, vx, vy, valid):
     """Positions, velocities (finite differences, the first from the last observed position) and
     validity of every row: the history repeated per mode, then the mode's prediction."""
@@ -40,7 +40,7 @@ def _states_loop(hx, hy, hvx, hvy, hvalid, xy, dt, x, y, vx, vy, valid):
                 px, py = qx, qy
 
 
-@compiled
+@compiled(release_gil=False)
 def _heading_loop(hpsi, vx, vy, angle, k_n, min_speed, psi):
     """Headings: the history's, then the velocity's direction while the agent moves at least
     `min_speed`, else the previous heading (the last observed one before the first move).
@@ -110,7 +110,7 @@ def _block_sum(a, start, n):
     return res
 
 
-@compiled
+@compiled(release_gil=False)
 def pairwise_sum(a, start, n):
     """np.sum(a[start:start + n]) for float64 a, added as numpy adds: `_block_sum` up to
     PAIRWISE_BLOCK values, above that the sum of two halves (each a multiple of 8 long where it
@@ -143,7 +143,7 @@ def pairwise_sum(a, start, n):
     return values[0]
 
 
-@compiled
+@compiled(release_gil=False)
 def _measures_loop(n_seg, agents, probs, a, b, ttc, min_ttc, conflict, dt, min_ttc_s):
     """`future_ssm._segment_measures`' arithmetic, element by element in numpy's order: sums over
     modes (axis 0 of the (K, P) grids) in order, as numpy adds row after row, except for a single

@@ -6,7 +6,7 @@ from every resampled polyline to the agents (which polylines a full map keeps).
 Why compiled: a segment's map arrives as tens of thousands of points, most of them outside the
 disk, and the service builds features for batches of one or two segments. The vectorised forms
 in `model.polylines` make a few dozen numpy passes over all points (each a temporary array) and
-pay a fixed cost per call; a loop touches each point once and releases the GIL.
+pay a fixed cost per call; a loop touches each point once (and keeps the GIL: risk_labels.jit says why).
 
 Each loop repeats the arithmetic of the vectorised form it replaces, operation for operation
 (IEEE double, no fast-math; np.interp's interval search and slope, numpy's order of additions),
@@ -26,7 +26,7 @@ from model.polylines import CLIP_MARGIN_M
 from risk_labels.jit import compiled, inlined
 
 
-@compiled
+@compiled(release_gil=False)
 def _clip_loop(points, offsets, centres, radius, reach, out, out_off, parent):
     """Repeated points dropped, then every segment's part inside its polyline's disk; fills
     out / out_off / parent and returns (points written, pieces written)."""
@@ -100,7 +100,7 @@ def clip_to_disks(points: np.ndarray, offsets: np.ndarray, centres: np.ndarray,
     return out[:n_pts].copy(), out_off[: n_pieces + 1].copy(), parent[:n_pieces].copy()
 
 
-@compiled
+@compiled(release_gil=False)
 def _segment_arc_loop(points, offsets, seg_of, out):
     """Arc length from each polyline's start, as the numpy form it replaced
     (`tests/fast_path_reference.segment_arc_reference`): one running sum over
@@ -133,7 +133,7 @@ def segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray) -> 
     return out
 
 
-@compiled
+@compiled(release_gil=False)
 def _interp_row(s, v, first, count, x):
     """`polylines._interp_rows` of one row and one coordinate (np.interp's arithmetic)."""
     j = -1
@@ -165,7 +165,7 @@ def _polyline_arc(points, offsets, s):
             s[z] = acc
 
 
-@compiled
+@compiled(release_gil=False)
 def _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, fill):
     """Counts (fill False) or writes (fill True) every interval's points, `s` the
     `_polyline_arc` of the points."""
@@ -196,7 +196,7 @@ def _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, fill):
             out_off[k + 1] = w
 
 
-@compiled
+@compiled(release_gil=False)
 def _arc_loop(points, offsets, s):
     _polyline_arc(points, offsets, s)
 
@@ -301,7 +301,7 @@ def _group_bounds(group_of, n_groups, out):
         out[g] = i
 
 
-@compiled
+@compiled(release_gil=False)
 def _resample_loop(points, offsets, seg_of, arc, n_seg, max_length, steps):
     """The clipped polylines of many segments cut into pieces of at most max_length and every piece
     resampled at `steps` (fractions of its length) on its segment's own arc-length keys."""
@@ -363,7 +363,7 @@ def resample_pieces(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray,
                           float(max_length), np.ascontiguousarray(steps, dtype=np.float64))
 
 
-@compiled
+@compiled(release_gil=False)
 def _middle_loop(points, offsets, piece, lo, hi, kept_seg, n_seg):
     """Every kept interval's points (`interval_points`, repeated points dropped), and where its
     middle lies on its segment's keys: (x, y) and the indices of the points around it."""
@@ -430,7 +430,7 @@ def piece_middles(points: np.ndarray, offsets: np.ndarray, piece: np.ndarray, lo
 NEAR_TIE_REL = 1e-9  # squared distances this close to a polyline's least one get their exact hypot
 
 
-@compiled
+@compiled(release_gil=False)
 def _nearest_gap_loop(res, agent_xy, out):
     """Per polyline, the least hypot over its points and the agents. hypot is slow, so a first pass
     finds the least squared distance and only entries within NEAR_TIE_REL of it (rounding cannot

@@ -26,13 +26,13 @@ MIN_REL_SPEED_SQ = 1e-12  # (m/s)^2, floor of |dv|^2 in the closest-approach tim
 PARALLEL_SLACK_RAD = 1e-12  # headings this close to the sideswipe limit count as parallel
 
 
-@_compiled
+@_compiled(release_gil=False)
 def _wrap(a: float) -> float:
     """(a + pi) mod 2 pi - pi with numpy's floor-mod sign rule (numba's % on floats follows Python)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@_compiled
+@_compiled(release_gil=False)
 def _axis_interval(p: float, s: float, r: float, enter: float, leave: float):
     """Intersect [enter, leave] with {t : -r <= p + t s <= r} (one separating axis)."""
     if s != 0.0:
@@ -47,7 +47,7 @@ def _axis_interval(p: float, s: float, r: float, enter: float, leave: float):
     return (lo if lo > enter else enter), (hi if hi < leave else leave)
 
 
-@_compiled
+@_compiled(release_gil=False)
 def _axis_radii(c1, s1, hl1, hw1, c2, s2, hl2, hw2):
     """The two boxes' summed half-extents along box 1's axes (u1, v1), then box 2's (u2, v2): the
     separating-axis bounds of `geometry._overlap_cs` and `_contact_interval_cs`."""
@@ -57,7 +57,7 @@ def _axis_radii(c1, s1, hl1, hw1, c2, s2, hl2, hw2):
             hl2 + hl1 * cd + hw1 * sd, hw2 + hl1 * sd + hw1 * cd)
 
 
-@_compiled
+@_compiled(release_gil=False)
 def box_ttc(dx, dy, wx, wy, c1, s1, hl1, hw1, c2, s2, hl2, hw2, horizon) -> float:
     """`geometry.ttc_boxes` of one pair: first contact time of box 2 moving at (wx, wy) relative
     to box 1, offset (dx, dy) from it; inf when none within the horizon (and for NaN input, where
@@ -76,7 +76,7 @@ def box_ttc(dx, dy, wx, wy, c1, s1, hl1, hw1, c2, s2, hl2, hw2, horizon) -> floa
     return math.inf
 
 
-@_compiled
+@_compiled(release_gil=False)
 def pair_frame_ttc_loop(x, y, vx, vy, psi, valid, length, width, i, j, first, horizon, parallel_rad, out):
     """Fill out (P, T - first) with each pair's box TTC at each frame from `first` on (inf stays
     where the rule skips it).
@@ -116,7 +116,7 @@ def pair_frame_ttc_loop(x, y, vx, vy, psi, valid, length, width, i, j, first, ho
                                 cb, sb, 0.5 * length[b], 0.5 * width[b], horizon)
 
 
-@_compiled
+@_compiled(release_gil=False)
 def boxes_overlap(dx, dy, c1, s1, hl1, hw1, c2, s2, hl2, hw2) -> bool:
     """`geometry.box_overlap` of one pair (closed boxes; (dx, dy) = centre 2 - centre 1)."""
     ru1, rv1, ru2, rv2 = _axis_radii(c1, s1, hl1, hw1, c2, s2, hl2, hw2)
@@ -124,7 +124,7 @@ def boxes_overlap(dx, dy, c1, s1, hl1, hw1, c2, s2, hl2, hw2) -> bool:
                 or abs(dx * c2 + dy * s2) > ru2 or abs(-dx * s2 + dy * c2) > rv2)
 
 
-@_compiled
+@_compiled(release_gil=False)
 def pair_pet_loop(x, y, psi, valid, length, width, i, j, dt, out):
     """Fill out (P,) with each pair's observed PET: min |fa - fb| dt over frames whose boxes overlap
     (inf stays where none do). Centres further apart than the two half-diagonals are skipped
@@ -175,7 +175,7 @@ def pair_pet(x, y, psi, valid, length, width, i, j, dt: float) -> np.ndarray:
     return out
 
 
-@_compiled
+@_compiled(release_gil=False)
 def least_ttc_loop(x, y, vx, vy, c, s, hl, hw, radius, i, j, horizon, out):
     """Per agent, the least box TTC over pairs (i, j): `ssm._ttc_kernel` (the circle cull, then
     the contact interval) per pair, reduced with min into out[i] and out[j]."""

@@ -28,3 +28,26 @@ def test_compiled_loops_run_after_loading_from_the_disk_cache(tmp_path):
         assert run.returncode == 0, run.stderr[-2000:]
         assert run.stdout.split() == ["True", "True"]
     assert any((tmp_path / "numba").rglob("*.nbc"))  # the second run had a cache to load
+
+
+def test_the_model_threads_loops_keep_the_gil_and_the_readers_release_it():
+    """risk_labels.jit: the loops the model thread runs hold the GIL (handing it to the event loop
+    for tens of microseconds cost the model thread a wait each time); the readers that run on the
+    event loop release it. Every compiled loop of these modules is one or the other."""
+    import importlib
+
+    from numba.core.registry import CPUDispatcher
+
+    def loops(name):
+        module = importlib.import_module(name)
+        found = {k: v for k, v in vars(module).items() if isinstance(v, CPUDispatcher)
+                 and v.targetoptions.get("inline") != "always"}
+        assert found, name
+        return found
+
+    for name in ("model.polyline_kernels", "model.future_kernels", "risk_labels.pair_kernels"):
+        for loop, dispatcher in loops(name).items():
+            assert dispatcher.targetoptions.get("nogil") is False, f"{name}.{loop}"
+    for name in ("service.wire_read", "service.json_read", "service.json_scan", "service.json_numbers"):
+        for loop, dispatcher in loops(name).items():
+            assert dispatcher.targetoptions.get("nogil") is True, f"{name}.{loop}"
