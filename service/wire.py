@@ -14,6 +14,7 @@ place they are defined.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from typing import Any
@@ -38,7 +39,7 @@ _RESULT, _AGENT, _TRAJ = _numbers(pb2.Result), _numbers(pb2.AgentResult), _numbe
 _RESPONSE_RESULTS = _numbers(pb2.ScoreResponse)["results"]
 
 
-def _varint(n: int) -> bytes:
+def _encode_varint(n: int) -> bytes:
     out = bytearray()
     while n > 0x7F:
         out.append((n & 0x7F) | 0x80)
@@ -47,6 +48,16 @@ def _varint(n: int) -> bytes:
     return bytes(out)
 
 
+# the lengths a result writes (ids, trajectories, agents) are nearly all below 2**14: their
+# encodings are looked up instead of built byte by byte, 60-odd times per result
+_SMALL_VARINTS = tuple(_encode_varint(n) for n in range(1 << 14))
+
+
+def _varint(n: int) -> bytes:
+    return _SMALL_VARINTS[n] if 0 <= n < len(_SMALL_VARINTS) else _encode_varint(n)
+
+
+@functools.cache
 def _key(field: int, wire_type: int) -> bytes:
     return _varint(field << 3 | wire_type)
 

@@ -641,6 +641,20 @@ def test_hand_written_result_bytes_equal_the_protobuf_serialisation(test_model):
     assert wire.serialize(pb2.Result(id="x")) == pb2.Result(id="x").SerializeToString()
 
 
+def test_varints_looked_up_or_built_equal_protobufs_encoding():
+    """service.wire looks small varints up in a table and builds the rest: both must be protobuf's
+    encoding, at the table's edge and at every byte-count boundary."""
+    from google.protobuf.internal.encoder import _VarintBytes
+
+    from service import wire
+
+    edges = [0, 1, 127, 128, 255, 300, (1 << 14) - 1, 1 << 14, (1 << 14) + 1, (1 << 21) - 1, 1 << 21,
+             (1 << 28) + 5, (1 << 35) + 7]
+    for n in edges + list(range(0, 1 << 14, 97)):
+        assert wire._varint(n) == _VarintBytes(n), n
+    assert wire._key(15, 2) == _VarintBytes(15 << 3 | 2) and wire._key(16, 1) == _VarintBytes(16 << 3 | 1)
+
+
 def test_default_onnxruntime_threads_leave_a_core_to_the_event_loop():
     from service.config import default_intra_op_threads
 
