@@ -103,6 +103,36 @@ class Polyline:
     points: np.ndarray
 
 
+class PolylineSet(Sequence[Polyline]):
+    """A segment's polylines kept as one (K, 2) float64 points array, their types and point
+    counts: a sequence of Polyline views (points[start:end]) made on access. Why: the request
+    readers read a map as one points array, and a Polyline object per polyline (64 per segment)
+    was built on the event loop only for `build_features` to concatenate them again on the model
+    thread. Only validators create one (the points already checked); do not modify it."""
+
+    __slots__ = ("types", "points", "counts", "ends")
+
+    def __init__(self, types: list[str], points: np.ndarray, counts: list[int]) -> None:
+        if len(types) != len(counts) or points.shape != (sum(counts), 2):
+            raise ValueError(f"PolylineSet: {len(types)} types, {len(counts)} counts and points of shape "
+                             f"{points.shape} do not agree")
+        self.types, self.points, self.counts = types, points, counts
+        self.ends = np.cumsum(counts, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.types)
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        i = range(len(self))[index]  # IndexError, negative indices
+        end = int(self.ends[i])
+        return Polyline(self.types[i], self.points[end - self.counts[i]:end])
+
+    def __repr__(self) -> str:
+        return f"PolylineSet({len(self)} polylines, {len(self.points)} points)"
+
+
 @dataclasses.dataclass
 class Segment:
     """H history frames of N agents plus nearby map polylines, in the input's coordinates.
@@ -591,6 +621,21 @@ def _concat_validated(polylines: Sequence[Polyline]) -> tuple[np.ndarray, np.nda
     return np.concatenate(pts, axis=0).astype(np.float64, copy=False), off, [pl.type for pl in polylines]
 
 
+def _concat_segments(polylines_of: Sequence[Sequence[Polyline]]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Every segment's polylines, in order, as `_concat_validated` gives them: from the segments'
+    points arrays where all are PolylineSets (one concatenation per batch instead of one array
+    per polyline), else polyline by polyline."""
+    if not polylines_of or not all(type(p) is PolylineSet for p in polylines_of):
+        return _concat_validated([pl for polys in polylines_of for pl in polys])
+    counts = [k for p in polylines_of for k in p.counts]
+    if not counts:
+        return np.zeros((0, 2)), np.zeros(1, dtype=np.int64), []
+    off = np.zeros(len(counts) + 1, dtype=np.int64)
+    off[1:] = np.cumsum(counts)
+    pts = np.concatenate([p.points for p in polylines_of], axis=0).astype(np.float64, copy=False)
+    return pts, off, [t for p in polylines_of for t in p.types]
+
+
 def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
                 agent_xy_of: Sequence[np.ndarray], cfg: FeatureConfig) -> list[dict[str, np.ndarray]]:
     """Map inputs of many segments, the same arrays `_prepare` + the polyline poses give for each
@@ -600,7 +645,7 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
     nearest pieces, where a segment has more than `max_polylines`, runs per segment."""
     n_seg = len(polylines_of)
     seg_of_input = np.repeat(np.arange(n_seg), [len(p) for p in polylines_of])
-    pts, off, types = _concat_validated([pl for polys in polylines_of for pl in polys])
+    pts, off, types = _concat_segments(polylines_of)
     pts, off, parent = polyline_kernels.clip_to_disks(pts, off, origins[seg_of_input], cfg.map_radius_m)
     seg_of = seg_of_input[parent]  # segment of every clipped piece (non-decreasing)
     arc = polyline_kernels.segment_arc(pts, off, seg_of)

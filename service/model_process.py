@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from model.features import Polyline, Segment, ValidatedSegment
+from model.features import Polyline, PolylineSet, Segment, ValidatedSegment
 from service.workers import die_with_parent
 
 log = logging.getLogger("riskscreen.service")
@@ -73,11 +73,15 @@ def pack_request(segments: Sequence[Segment], decode_top_k: int | None) -> bytes
     rows = []
     for s in segments:
         lines = s.polylines
-        sizes = np.fromiter((len(p.points) for p in lines), dtype=np.int64, count=len(lines))
-        points = np.concatenate([p.points for p in lines]) if lines else np.zeros((0, 2))
+        if type(lines) is PolylineSet:  # already in this form
+            types, sizes, points = lines.types, np.asarray(lines.counts, dtype=np.int64), lines.points
+        else:
+            types = [p.type for p in lines]
+            sizes = np.fromiter((len(p.points) for p in lines), dtype=np.int64, count=len(lines))
+            points = np.concatenate([p.points for p in lines]) if lines else np.zeros((0, 2))
         rows.append((
             isinstance(s, ValidatedSegment), s.id, s.dt, s.agent_ids, s.agent_types,
-            *(getattr(s, name) for name in _SEGMENT_ARRAYS), [p.type for p in lines], sizes, points,
+            *(getattr(s, name) for name in _SEGMENT_ARRAYS), types, sizes, points,
         ))
     return pickle.dumps((decode_top_k, rows), protocol=_PICKLE)
 
@@ -88,9 +92,13 @@ def unpack_request(data: bytes) -> tuple[int | None, list[Segment]]:
     decode_top_k, rows = pickle.loads(data)
     out: list[Segment] = []
     for validated, seg_id, dt, ids, types, *arrays, line_types, sizes, points in rows:
-        pieces = np.split(points, np.cumsum(sizes)[:-1]) if len(sizes) else []
+        lines: Sequence[Polyline]
+        if validated:  # points checked: one array, as the validators make it
+            lines = PolylineSet(line_types, points, sizes.tolist())
+        else:  # as sent, for build_features' validation to name what is wrong
+            pieces = np.split(points, np.cumsum(sizes)[:-1]) if len(sizes) else []
+            lines = [Polyline(t, p) for t, p in zip(line_types, pieces, strict=True)]
         kind = ValidatedSegment if validated else Segment
-        lines = [Polyline(t, p) for t, p in zip(line_types, pieces, strict=True)]
         out.append(kind(seg_id, dt, ids, types, *arrays, polylines=lines))
     return decode_top_k, out
 

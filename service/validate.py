@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from model.features import POLYLINE_TYPES, Polyline, ValidatedSegment, scene_origin
+from model.features import POLYLINE_TYPES, Polyline, PolylineSet, ValidatedSegment, scene_origin
 from risk_labels.types import normalise_agent_type
 from service import json_read, wire_read
 from service.schemas import MAX_ID_CHARS, MAX_SIZE_M, MAX_SPEED_MS, InputLimits
@@ -321,8 +321,7 @@ class FastValidator:
             raise _Reject
         if points.shape != (sum(counts), 2) or not (np.abs(points) <= c).all():
             raise _Reject
-        ends = list(itertools.accumulate(counts))
-        kept = [Polyline(pt, points[e - k : e]) for pt, k, e in zip(poly_types, counts, ends, strict=True)]
+        kept: Sequence[Polyline] = PolylineSet(poly_types, points, counts)
         raw_valid = np.ones((n, t), dtype=bool) if valid is None else valid
         if map_id is not None:
             index = self.maps.get(map_id) if _id_ok(map_id) else None

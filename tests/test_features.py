@@ -17,6 +17,7 @@ from model.features import (
     POLYLINE_TYPES,
     FeatureConfig,
     Polyline,
+    PolylineSet,
     Segment,
     SegmentError,
     build_features,
@@ -601,6 +602,54 @@ def test_batched_map_features_with_empty_maps_and_no_agents():
     _assert_same_segment_arrays([empty] + segs + [far, nobody])
     _assert_same_segment_arrays([empty])
     _assert_same_segment_arrays([nobody])
+
+
+def _packed(seg):
+    """The segment with its polylines as one PolylineSet, as the service's validators make it."""
+    lines = list(seg.polylines)
+    points = np.concatenate([pl.points for pl in lines]) if lines else np.zeros((0, 2))
+    return dataclasses.replace(seg, polylines=PolylineSet([pl.type for pl in lines], points,
+                                                          [len(pl.points) for pl in lines]))
+
+
+def test_a_polyline_set_is_the_sequence_of_its_polylines():
+    import pickle
+
+    rng = np.random.default_rng(4)
+    seg = validate_segment(make_segment(rng, n=3, n_poly=5, sid="p"), CFG)
+    lines, packed = list(seg.polylines), _packed(seg).polylines
+    assert len(packed) == 5 and [pl.type for pl in packed] == [pl.type for pl in lines]
+    for got, want in zip(packed, lines, strict=True):
+        assert np.array_equal(got.points, want.points)
+    assert np.array_equal(packed[-1].points, lines[-1].points) and packed[-1].type == lines[-1].type
+    assert [pl.type for pl in packed[1:4]] == [pl.type for pl in lines[1:4]]
+    with pytest.raises(IndexError):
+        packed[5]
+    again = pickle.loads(pickle.dumps(packed))
+    assert again.types == packed.types and np.array_equal(again.points, packed.points)
+    with pytest.raises(ValueError, match="do not agree"):
+        PolylineSet(["other"], np.zeros((3, 2)), [2])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_map_features_of_polyline_sets_equal_those_of_polyline_lists(seed):
+    """build_features concatenates a batch's PolylineSets whole instead of polyline by polyline:
+    the arrays must not change, whether every segment of the batch is packed or only some are."""
+    from model.features import _segments_arrays
+
+    rng = np.random.default_rng(900 + seed)
+    segs = _mixed_segments(rng, 8)
+    segs[2].polylines = []
+    checked = [validate_segment(s, CFG) for s in segs]
+    want = _segments_arrays(checked, CFG)
+    for batch in ([_packed(s) for s in checked], [_packed(s) if i % 2 else s for i, s in enumerate(checked)]):
+        got = _segments_arrays(batch, CFG)
+        for (a, fa), (b, fb) in zip(got, want, strict=True):
+            assert a.keys() == b.keys() and fa.num_polylines == fb.num_polylines
+            for name in a:
+                assert np.array_equal(a[name], b[name]), name
+    empty = [_packed(checked[2])]
+    assert _segments_arrays(empty, CFG)[0][0]["map_mask"].shape == (0,)
 
 
 def test_batched_map_features_equal_the_reference_on_real_windows(data_root):
