@@ -121,7 +121,13 @@ class BatchedLineHandler(logging.StreamHandler):
 
 def configure_logging(level: str = "info", access_flush_ms: float = 0.0) -> None:
     """JSON lines on stderr for our loggers; uvicorn's own access log is off (we write ours).
-    `access_flush_ms` > 0 batches request lines (`BatchedLineHandler`)."""
+    `access_flush_ms` > 0 batches request lines (`BatchedLineHandler`).
+
+    A record no longer looks up its caller's file and line, its thread or its process: the
+    JSON lines carry none of them, and the caller lookup walked the stack on the event loop for
+    every request line (the switches of the logging HOWTO's "Optimization" section)."""
+    logging._srcfile = None
+    logging.logThreads = logging.logProcesses = logging.logMultiprocessing = False
     handler = BatchedLineHandler(sys.stderr, access_flush_ms / 1000.0)
     handler.setFormatter(JsonLineFormatter())
     for name in ("riskscreen", "uvicorn.error"):
