@@ -133,26 +133,6 @@ def segment_arc(points: np.ndarray, offsets: np.ndarray, seg_of: np.ndarray) -> 
     return out
 
 
-@compiled(release_gil=False)
-def _interp_row(s, v, first, count, x):
-    """`polylines._interp_rows` of one row and one coordinate (np.interp's arithmetic)."""
-    j = -1
-    for i in range(first, first + count):
-        if s[i] <= x:
-            j += 1
-    last = first + count - 1
-    if j < 0:
-        return v[first]
-    jg = first + (j if j < count - 1 else count - 1)
-    if j < count - 1 and s[jg] == x:
-        return v[jg]
-    if j >= count - 1:
-        return v[last]
-    nxt = jg + 1
-    slope = (v[nxt] - v[jg]) / (s[nxt] - s[jg])
-    return slope * (x - s[jg]) + v[jg]
-
-
 @inlined
 def _polyline_arc(points, offsets, s):
     """Arc length from each polyline's start, summed point by point (the intervals' own keys)."""
@@ -169,7 +149,6 @@ def _polyline_arc(points, offsets, s):
 def _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, fill):
     """Counts (fill False) or writes (fill True) every interval's points, `s` the
     `_polyline_arc` of the points."""
-    xs, ys = points[:, 0], points[:, 1]
     for k in range(len(piece)):
         first, last = offsets[piece[k]], offsets[piece[k] + 1] - 1
         count = last - first + 1
@@ -179,18 +158,20 @@ def _interval_loop(points, offsets, piece, lo, hi, s, out_off, out, fill):
         w = out_off[k]
         if not full:
             if fill:
-                out[w, 0] = _interp_row(s, xs, first, count, lo[k])
-                out[w, 1] = _interp_row(s, ys, first, count, lo[k])
+                j = _after_last_at_most(s, first, count, lo[k]) - 1
+                out[w, 0] = _interp_from(s, points, 0, first, count, lo[k], j)
+                out[w, 1] = _interp_from(s, points, 1, first, count, lo[k], j)
             w += 1
         for z in range(first, last + 1):
             if full or (s[z] > lo[k] + eps and s[z] < hi[k] - eps):
                 if fill:
-                    out[w, 0], out[w, 1] = xs[z], ys[z]
+                    out[w, 0], out[w, 1] = points[z, 0], points[z, 1]
                 w += 1
         if not full:
             if fill:
-                out[w, 0] = _interp_row(s, xs, first, count, hi[k])
-                out[w, 1] = _interp_row(s, ys, first, count, hi[k])
+                j = _after_last_at_most(s, first, count, hi[k]) - 1
+                out[w, 0] = _interp_from(s, points, 0, first, count, hi[k], j)
+                out[w, 1] = _interp_from(s, points, 1, first, count, hi[k], j)
             w += 1
         if not fill:
             out_off[k + 1] = w
