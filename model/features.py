@@ -104,20 +104,22 @@ class Polyline:
 
 
 class PolylineSet(Sequence[Polyline]):
-    """A segment's polylines kept as one (K, 2) float64 points array, their types and point
-    counts: a sequence of Polyline views (points[start:end]) made on access. Why: the request
-    readers read a map as one points array, and a Polyline object per polyline (64 per segment)
-    was built on the event loop only for `build_features` to concatenate them again on the model
-    thread. Only validators create one (the points already checked); do not modify it."""
+    """A segment's polylines kept as one (K, 2) float64 points array, their types and offsets
+    (polyline q is points[offsets[q]:offsets[q + 1]]): a sequence of Polyline views made on
+    access. Why: the request readers read a map as one points array, and a Polyline object per
+    polyline (64 per segment) was built on the event loop only for `build_features` to
+    concatenate them again on the model thread. Only validators create one (the points already
+    checked); do not modify it."""
 
-    __slots__ = ("types", "points", "counts", "ends")
+    __slots__ = ("types", "points", "offsets")
 
-    def __init__(self, types: list[str], points: np.ndarray, counts: list[int]) -> None:
-        if len(types) != len(counts) or points.shape != (sum(counts), 2):
+    def __init__(self, types: list[str], points: np.ndarray, counts: Sequence[int]) -> None:
+        offsets = np.zeros(len(counts) + 1, dtype=np.int64)
+        offsets[1:] = np.cumsum(counts)
+        if len(types) != len(counts) or points.shape != (offsets[-1], 2):
             raise ValueError(f"PolylineSet: {len(types)} types, {len(counts)} counts and points of shape "
                              f"{points.shape} do not agree")
-        self.types, self.points, self.counts = types, points, counts
-        self.ends = np.cumsum(counts, dtype=np.int64)
+        self.types, self.points, self.offsets = types, points, offsets
 
     def __len__(self) -> int:
         return len(self.types)
@@ -126,8 +128,7 @@ class PolylineSet(Sequence[Polyline]):
         if isinstance(index, slice):
             return [self[i] for i in range(*index.indices(len(self)))]
         i = range(len(self))[index]  # IndexError, negative indices
-        end = int(self.ends[i])
-        return Polyline(self.types[i], self.points[end - self.counts[i]:end])
+        return Polyline(self.types[i], self.points[self.offsets[i]:self.offsets[i + 1]])
 
     def __repr__(self) -> str:
         return f"PolylineSet({len(self)} polylines, {len(self.points)} points)"
@@ -627,11 +628,9 @@ def _concat_segments(polylines_of: Sequence[Sequence[Polyline]]) -> tuple[np.nda
     per polyline), else polyline by polyline."""
     if not polylines_of or not all(type(p) is PolylineSet for p in polylines_of):
         return _concat_validated([pl for polys in polylines_of for pl in polys])
-    counts = [k for p in polylines_of for k in p.counts]
-    if not counts:
-        return np.zeros((0, 2)), np.zeros(1, dtype=np.int64), []
-    off = np.zeros(len(counts) + 1, dtype=np.int64)
-    off[1:] = np.cumsum(counts)
+    bases = np.cumsum([0] + [len(p.points) for p in polylines_of[:-1]])  # each segment's first point
+    off = np.concatenate([np.zeros(1, np.int64)]
+                         + [p.offsets[1:] + b for p, b in zip(polylines_of, bases, strict=True)])
     pts = np.concatenate([p.points for p in polylines_of], axis=0).astype(np.float64, copy=False)
     return pts, off, [t for p in polylines_of for t in p.types]
 

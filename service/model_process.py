@@ -74,7 +74,7 @@ def pack_request(segments: Sequence[Segment], decode_top_k: int | None) -> bytes
     for s in segments:
         lines = s.polylines
         if type(lines) is PolylineSet:  # already in this form
-            types, sizes, points = lines.types, np.asarray(lines.counts, dtype=np.int64), lines.points
+            types, sizes, points = lines.types, np.diff(lines.offsets), lines.points
         else:
             types = [p.type for p in lines]
             sizes = np.fromiter((len(p.points) for p in lines), dtype=np.int64, count=len(lines))
@@ -94,7 +94,7 @@ def unpack_request(data: bytes) -> tuple[int | None, list[Segment]]:
     for validated, seg_id, dt, ids, types, *arrays, line_types, sizes, points in rows:
         lines: Sequence[Polyline]
         if validated:  # points checked: one array, as the validators make it
-            lines = PolylineSet(line_types, points, sizes.tolist())
+            lines = PolylineSet(line_types, points, sizes)
         else:  # as sent, for build_features' validation to name what is wrong
             pieces = np.split(points, np.cumsum(sizes)[:-1]) if len(sizes) else []
             lines = [Polyline(t, p) for t, p in zip(line_types, pieces, strict=True)]
