@@ -133,6 +133,26 @@ class PolylineSet(Sequence[Polyline]):
     def __repr__(self) -> str:
         return f"PolylineSet({len(self)} polylines, {len(self.points)} points)"
 
+    @classmethod
+    def of(cls, polylines: Sequence[Polyline]) -> PolylineSet:
+        """Checked polylines (float64 (P, 2) points) as one set; a set is returned as it is."""
+        if type(polylines) is cls:
+            return polylines
+        lines = list(polylines)
+        points = np.concatenate([pl.points for pl in lines]) if lines else np.zeros((0, 2))
+        return cls([pl.type for pl in lines], points.astype(np.float64, copy=False),
+                   [len(pl.points) for pl in lines])
+
+    def take(self, indices: Sequence[int] | np.ndarray) -> PolylineSet:
+        """The polylines at `indices`, in that order, as a new set: one gather of their points
+        (a map's polylines near a segment, without a Polyline object per polyline)."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        starts = self.offsets[idx]
+        counts = self.offsets[idx + 1] - starts
+        firsts = np.cumsum(counts) - counts  # where each taken polyline starts in the new points
+        rows = np.arange(int(counts.sum())) + np.repeat(starts - firsts, counts)
+        return PolylineSet([self.types[i] for i in idx.tolist()], self.points[rows], counts)
+
 
 @dataclasses.dataclass
 class Segment:
@@ -154,7 +174,7 @@ class Segment:
     vy: np.ndarray  # (N, H) m/s
     heading: np.ndarray  # (N, H) rad
     valid: np.ndarray  # (N, H) bool
-    polylines: list[Polyline] = dataclasses.field(default_factory=list)
+    polylines: Sequence[Polyline] = dataclasses.field(default_factory=list)
 
     @property
     def num_agents(self) -> int:
@@ -167,7 +187,13 @@ class ValidatedSegment(Segment):
     arrays left-padded to H, zeros where not valid, canonical agent types, float64 (P, 2) polyline
     points. `build_features` takes it as it is instead of validating a second time. Only
     `validate_segment` and validators enforcing at least its rules (the service's request
-    validation, `service.validate`) create one; do not modify one after it was made."""
+    validation, `service.validate`) create one; do not modify one after it was made. Its
+    polylines are always one PolylineSet (a list given is packed into one), so that feature
+    building concatenates a batch's maps as one array per segment."""
+
+    def __post_init__(self) -> None:
+        if type(self.polylines) is not PolylineSet:
+            self.polylines = PolylineSet.of(self.polylines)
 
 
 @dataclasses.dataclass
@@ -505,16 +531,27 @@ def _history_arrays(
     return {name: cleaned[k] for k, name in enumerate(_HISTORY_NAMES)}
 
 
-def _check_polyline_coordinates(polylines: list[Polyline], cfg: FeatureConfig, sid: Any) -> None:
-    """Raise naming the first of `polylines` with a non-finite or out-of-range coordinate."""
+def _check_polyline_coordinates(polylines: list[Polyline], cfg: FeatureConfig, sid: Any,
+                                points: np.ndarray | None = None) -> None:
+    """Raise naming the first of `polylines` with a non-finite or out-of-range coordinate
+    (`points`: theirs concatenated, where the caller has them)."""
     # one array pass over all polylines checked so far; the loop only finds which one failed
-    if polylines and not _coordinates_ok(np.concatenate([pl.points for pl in polylines]), cfg):
+    if points is None and polylines:
+        points = np.concatenate([pl.points for pl in polylines])
+    if polylines and not _coordinates_ok(points, cfg):
         j = next(j for j, pl in enumerate(polylines) if not _coordinates_ok(pl.points, cfg))
         raise SegmentError(sid, f"polylines[{j}].points", "contains a non-finite or out-of-range coordinate")
 
 
-def _checked_polylines(segment: Segment, cfg: FeatureConfig, sid: Any) -> list[Polyline]:
-    """The segment's polylines with float64 (P, 2) points, P >= 2, known types, coordinates in range."""
+def _checked_polylines(segment: Segment, cfg: FeatureConfig, sid: Any) -> PolylineSet:
+    """The segment's polylines with float64 (P, 2) points, P >= 2, known types, coordinates in
+    range, as one PolylineSet."""
+    lines = segment.polylines
+    if (type(lines) is PolylineSet and lines.points.dtype == _FLOAT64
+            and set(lines.types) <= _POLYLINE_TYPE_SET and (np.diff(lines.offsets) >= 2).all()):
+        # one array already (a validator's, or a map's polylines near a segment)
+        _check_polyline_coordinates(lines, cfg, sid, lines.points)
+        return lines
     polylines: list[Polyline] = []
     for j, pl in enumerate(segment.polylines):
         pts = pl.points
@@ -523,8 +560,9 @@ def _checked_polylines(segment: Segment, cfg: FeatureConfig, sid: Any) -> list[P
             polylines.append(Polyline(pl.type, pts))  # already what the checks below would make of it
             continue
         polylines.append(_converted_polyline(pl, j, polylines, cfg, sid))
-    _check_polyline_coordinates(polylines, cfg, sid)
-    return polylines
+    packed = PolylineSet.of(polylines)
+    _check_polyline_coordinates(polylines, cfg, sid, packed.points)
+    return packed
 
 
 def _converted_polyline(
@@ -611,31 +649,19 @@ def _agent_arrays(segs: Sequence[Segment]) -> list[tuple[dict[str, np.ndarray], 
     return out
 
 
-def _concat_validated(polylines: Sequence[Polyline]) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """A validated segment's polylines (points already (P, 2) float64 arrays) as one flat
-    (points, offsets) pair and their types, repeated points still in (the clip loop drops them)."""
-    if not polylines:
+def _concat_segments(sets: Sequence[PolylineSet]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Every segment's polylines, in order, as one flat (points, offsets) pair and their types,
+    repeated points still in (the clip loop drops them): one concatenation per batch."""
+    if not sets:
         return np.zeros((0, 2)), np.zeros(1, dtype=np.int64), []
-    pts = [pl.points for pl in polylines]
-    off = np.zeros(len(pts) + 1, dtype=np.int64)
-    off[1:] = np.cumsum([len(p) for p in pts])
-    return np.concatenate(pts, axis=0).astype(np.float64, copy=False), off, [pl.type for pl in polylines]
-
-
-def _concat_segments(polylines_of: Sequence[Sequence[Polyline]]) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Every segment's polylines, in order, as `_concat_validated` gives them: from the segments'
-    points arrays where all are PolylineSets (one concatenation per batch instead of one array
-    per polyline), else polyline by polyline."""
-    if not polylines_of or not all(type(p) is PolylineSet for p in polylines_of):
-        return _concat_validated([pl for polys in polylines_of for pl in polys])
-    bases = np.cumsum([0] + [len(p.points) for p in polylines_of[:-1]])  # each segment's first point
+    bases = np.cumsum([0] + [len(p.points) for p in sets[:-1]])  # each segment's first point
     off = np.concatenate([np.zeros(1, np.int64)]
-                         + [p.offsets[1:] + b for p, b in zip(polylines_of, bases, strict=True)])
-    pts = np.concatenate([p.points for p in polylines_of], axis=0).astype(np.float64, copy=False)
-    return pts, off, [t for p in polylines_of for t in p.types]
+                         + [p.offsets[1:] + b for p, b in zip(sets, bases, strict=True)])
+    pts = np.concatenate([p.points for p in sets], axis=0)
+    return pts, off, [t for p in sets for t in p.types]
 
 
-def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
+def _map_arrays(polylines_of: Sequence[PolylineSet], origins: np.ndarray,
                 agent_xy_of: Sequence[np.ndarray], cfg: FeatureConfig) -> list[dict[str, np.ndarray]]:
     """Map inputs of many segments, the same arrays `_prepare` + the polyline poses give for each
     segment alone: flattening, clipping, splitting, resampling, interval extraction and the
@@ -680,8 +706,8 @@ def _map_arrays(polylines_of: Sequence[Sequence[Polyline]], origins: np.ndarray,
     ]
 
 
-def _segments_arrays(segs: Sequence[Segment], cfg: FeatureConfig) -> list[tuple[dict[str, np.ndarray],
-                                                                                SceneFrame]]:
+def _segments_arrays(segs: Sequence[ValidatedSegment],
+                     cfg: FeatureConfig) -> list[tuple[dict[str, np.ndarray], SceneFrame]]:
     """Network input arrays (unpadded) and SceneFrame of every (validated) segment."""
     agent_parts = _agent_arrays(segs)
     origins = [origin for _a, _p, _v, origin in agent_parts]

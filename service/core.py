@@ -19,7 +19,15 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from model.features import POLYLINE_TYPES, Polyline, Segment, SegmentError, scene_origin, validate_segment
+from model.features import (
+    POLYLINE_TYPES,
+    Polyline,
+    PolylineSet,
+    Segment,
+    SegmentError,
+    scene_origin,
+    validate_segment,
+)
 from service.batcher import Batcher, BatchPolicy
 from service.config import ServiceConfig
 from service.errors import ComputeFailed, DeadlineExceeded, Draining, QueueFull, ServiceError
@@ -82,9 +90,17 @@ class MapIndex:
             for p in polylines
         )
 
-    def near(self, center: np.ndarray, radius: float) -> list[Polyline]:
+        # the whole map as one float64 set, where its polylines are ones a segment may carry, so
+        # that a segment's crop is one gather of points (else `near` lists them for validation)
+        self.packed = PolylineSet.of([Polyline(p.type, np.asarray(p.points, dtype=np.float64))
+                                      for p in polylines]) if self.types_ok else None
+
+    def near(self, center: np.ndarray, radius: float) -> Sequence[Polyline]:
+        """The polylines whose bounding box comes within `radius` of `center`, in map order."""
         nearest = np.clip(center[None, :], self.lo, self.hi)
         keep = np.flatnonzero(np.hypot(*(nearest - center[None, :]).T) <= radius)
+        if self.packed is not None:
+            return self.packed.take(keep)
         return [self.polylines[i] for i in keep]
 
 

@@ -331,10 +331,7 @@ class FastValidator:
             rows = np.arange(n)
             x, y = stacked[0], stacked[1]
             origin = scene_origin(x[rows, last], y[rows, last], raw_valid[:, -1])
-            kept = [
-                Polyline(p.type, np.asarray(p.points, dtype=np.float64))
-                for p in index.near(origin, self.map_radius_m)
-            ]
+            kept = index.near(origin, self.map_radius_m)  # a PolylineSet: the map's types are ok
         # normalise as validate_segment does: left-pad to H as unobserved, zeros where not valid
         pad = h - t
         full_valid = np.zeros((n, h), dtype=bool)

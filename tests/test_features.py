@@ -604,20 +604,19 @@ def test_batched_map_features_with_empty_maps_and_no_agents():
     _assert_same_segment_arrays([nobody])
 
 
-def _packed(seg):
-    """The segment with its polylines as one PolylineSet, as the service's validators make it."""
-    lines = list(seg.polylines)
-    points = np.concatenate([pl.points for pl in lines]) if lines else np.zeros((0, 2))
-    return dataclasses.replace(seg, polylines=PolylineSet([pl.type for pl in lines], points,
-                                                          [len(pl.points) for pl in lines]))
+def _as_list(seg):
+    """The segment's polylines as Polyline objects, as a plain Segment carries them."""
+    return [Polyline(pl.type, pl.points.copy()) for pl in seg.polylines]
 
 
 def test_a_polyline_set_is_the_sequence_of_its_polylines():
     import pickle
 
     rng = np.random.default_rng(4)
-    seg = validate_segment(make_segment(rng, n=3, n_poly=5, sid="p"), CFG)
-    lines, packed = list(seg.polylines), _packed(seg).polylines
+    raw = make_segment(rng, n=3, n_poly=5, sid="p")
+    packed = validate_segment(raw, CFG).polylines
+    lines = [Polyline(pl.type, np.asarray(pl.points, dtype=np.float64)) for pl in raw.polylines]
+    assert type(packed) is PolylineSet
     assert len(packed) == 5 and [pl.type for pl in packed] == [pl.type for pl in lines]
     for got, want in zip(packed, lines, strict=True):
         assert np.array_equal(got.points, want.points)
@@ -627,29 +626,43 @@ def test_a_polyline_set_is_the_sequence_of_its_polylines():
         packed[5]
     again = pickle.loads(pickle.dumps(packed))
     assert again.types == packed.types and np.array_equal(again.points, packed.points)
+    assert PolylineSet.of(packed) is packed
     with pytest.raises(ValueError, match="do not agree"):
         PolylineSet(["other"], np.zeros((3, 2)), [2])
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_map_features_of_polyline_sets_equal_those_of_polyline_lists(seed):
-    """build_features concatenates a batch's PolylineSets whole instead of polyline by polyline:
-    the arrays must not change, whether every segment of the batch is packed or only some are."""
-    from model.features import _segments_arrays
+def test_a_validated_segment_always_carries_one_polyline_set():
+    """Whoever makes a ValidatedSegment (validate_segment, the service's validator, the shard
+    reader) hands build_features one PolylineSet; a list given is packed, equal point for point."""
+    rng = np.random.default_rng(5)
+    seg = validate_segment(make_segment(rng, n=2, n_poly=6, sid="v"), CFG)
+    lines = _as_list(seg)
+    rebuilt = dataclasses.replace(seg, polylines=lines)
+    assert type(rebuilt.polylines) is PolylineSet
+    assert [pl.type for pl in rebuilt.polylines] == [pl.type for pl in lines]
+    assert all(np.array_equal(a.points, b.points) for a, b in zip(rebuilt.polylines, lines, strict=True))
+    assert type(dataclasses.replace(seg, polylines=[]).polylines) is PolylineSet
+    plain = Segment(**{**{f.name: getattr(seg, f.name) for f in dataclasses.fields(seg)}, "polylines": lines})
+    assert plain.polylines is lines  # a plain Segment keeps what it is given, for validation to name
+    # validate_segment of a segment carrying a set (a map's crop) checks its coordinates too
+    points = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, np.nan], [3.0, 3.0]])
+    bad = PolylineSet(["centerline"] * 2, points, [2, 2])
+    with pytest.raises(SegmentError, match=r"polylines\[1\]\.points"):
+        validate_segment(dataclasses.replace(make_segment(rng, n=2, n_poly=0, sid="w"), polylines=bad), CFG)
 
-    rng = np.random.default_rng(900 + seed)
-    segs = _mixed_segments(rng, 8)
-    segs[2].polylines = []
-    checked = [validate_segment(s, CFG) for s in segs]
-    want = _segments_arrays(checked, CFG)
-    for batch in ([_packed(s) for s in checked], [_packed(s) if i % 2 else s for i, s in enumerate(checked)]):
-        got = _segments_arrays(batch, CFG)
-        for (a, fa), (b, fb) in zip(got, want, strict=True):
-            assert a.keys() == b.keys() and fa.num_polylines == fb.num_polylines
-            for name in a:
-                assert np.array_equal(a[name], b[name]), name
-    empty = [_packed(checked[2])]
-    assert _segments_arrays(empty, CFG)[0][0]["map_mask"].shape == (0,)
+
+@pytest.mark.parametrize("seed", range(3))
+def test_taking_polylines_from_a_set_equals_indexing_the_list(seed):
+    rng = np.random.default_rng(40 + seed)
+    seg = validate_segment(make_segment(rng, n=2, n_poly=int(rng.integers(1, 30)), sid="t"), CFG)
+    packed, lines = seg.polylines, _as_list(seg)
+    for idx in (np.arange(len(lines)), rng.permutation(len(lines))[: len(lines) // 2],
+                np.array([len(lines) - 1, 0, len(lines) - 1]), np.zeros(0, dtype=np.int64)):
+        got = packed.take(idx)
+        want = [lines[i] for i in idx.tolist()]
+        assert [pl.type for pl in got] == [pl.type for pl in want]
+        assert len(got.points) == sum(len(pl.points) for pl in want)
+        assert all(np.array_equal(a.points, b.points) for a, b in zip(got, want, strict=True))
 
 
 def test_batched_map_features_equal_the_reference_on_real_windows(data_root):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -240,6 +241,24 @@ def test_a_map_that_fails_the_segment_rules_takes_the_reference_path(core):
     far = MapIndex([*MAP, Polyline("centerline", np.array([[0.0, 0.0], [5e6, 0.0]]))])
     assert far.max_abs > core.limits.max_coordinate_m
     assert MapIndex(MAP).types_ok and MapIndex(MAP).max_abs <= core.limits.max_coordinate_m
+
+
+def test_a_maps_polylines_near_a_point_are_those_whose_box_comes_within_the_radius():
+    """MapIndex.near gathers the crop out of the map's one points array: the same polylines, in
+    map order, as a loop over their bounding boxes finds; a map failing the rules lists them."""
+    rng = np.random.default_rng(12)
+    walks = [np.cumsum(rng.normal(0, 8, (int(k), 2)), axis=0) for k in rng.integers(2, 12, 40)]
+    lines = [Polyline("centerline", rng.uniform(-200, 200, 2) + w) for w in walks]
+    index = MapIndex(lines)
+    for center in rng.uniform(-150, 150, (6, 2)):
+        for radius in (0.0, 30.0, 90.0, 1e4):
+            boxed = [np.clip(center, pl.points.min(axis=0), pl.points.max(axis=0)) for pl in lines]
+            want = [pl for pl, b in zip(lines, boxed, strict=True) if math.dist(center, b) <= radius]
+            got = index.near(center, radius)
+            assert [pl.type for pl in got] == [pl.type for pl in want]
+            assert all(np.array_equal(a.points, b.points) for a, b in zip(got, want, strict=True))
+    odd = MapIndex([*lines, Polyline("centerline", np.array([[0.0, 0.0]]))])
+    assert odd.packed is None and len(odd.near(np.zeros(2), 1e4)) == len(lines) + 1
 
 
 MAPS = RECORDING.parents[2] / "maps"

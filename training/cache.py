@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from model.features import POLYLINE_TYPES, FeatureConfig, Polyline, Segment, ValidatedSegment
+from model.features import POLYLINE_TYPES, FeatureConfig, Polyline, PolylineSet, Segment, ValidatedSegment
 from model.maps import find_map, load_map
 from risk_labels.config import RiskLabelConfig, config_hash, config_to_dict
 from risk_labels.conflict_rule import ConflictResult
@@ -253,12 +253,16 @@ def arrays_to_windows(a: dict[str, np.ndarray], indices: Iterable[int] | None = 
     out = []
     for i, is_checked in zip(order.tolist(), checked.tolist(), strict=True):
         k = int(a["num_agents"][i])
-        polylines = [
-            Polyline(
-                POLYLINE_TYPES[int(a["poly_type"][q])], a["poly_points"][pt_start[q] : pt_start[q + 1]].copy()
-            )
-            for q in range(poly_start[i], poly_start[i + 1])
-        ]
+        q0, q1 = int(poly_start[i]), int(poly_start[i + 1])
+        polylines: Sequence[Polyline]
+        if is_checked:  # checked: the window's points as one array, as validate_segment makes them
+            polylines = PolylineSet([POLYLINE_TYPES[t] for t in a["poly_type"][q0:q1].tolist()],
+                                    a["poly_points"][pt_start[q0]:pt_start[q1]].astype(np.float64),
+                                    a["poly_len"][q0:q1])
+        else:
+            polylines = [Polyline(POLYLINE_TYPES[int(a["poly_type"][q])],
+                                  a["poly_points"][pt_start[q]:pt_start[q + 1]].copy())
+                         for q in range(q0, q1)]
         rec, start = str(a["recording"][i]), int(a["start_frame"][i])
         tids = a["track_ids"][i, :k].copy()
         valid = a["hist_valid"][i, :k].copy()
