@@ -15,7 +15,12 @@ busy is taken at once, all of it within those limits, or about half of it with h
 and lost once the model thread took its own). With a two-stage scorer and split_for_overlap, a
 batch collected while no batch is being decoded takes about half of what is queued when that is
 at least SPLIT_MIN_SEGMENTS, so that the rest computes while it is decoded (else, with every
-client in one batch, the two stages ran in turn). Padded rows are counted
+client in one batch, the two stages ran in turn). Likewise with one stage, a queue of at least
+2 x SPLIT_MIN_SEGMENTS that formed entirely after the last batch ended (every client waiting on
+that batch sent its next request at once) is taken about half at a time (split_idle_backlog):
+the event loop then answers one half's clients and reads their next requests while the model
+computes the other, instead of the two taking turns over one batch of everyone (HTTP at 32 and
+64 clients settled in that state, gRPC mostly not). Padded rows are counted
 (`riskscreen_batch_agent_rows_total{kind}`) beside the real agents. Jobs whose deadline passed
 while queued are answered DeadlineExceeded without being computed. `close()` stops new work; the
 model thread still answers everything already queued.
@@ -70,6 +75,8 @@ class BatchPolicy:
     # a two-stage scorer: while no batch is in its second stage, leave about half of the queue for
     # the next batch, whose first stage then overlaps this one's second
     split_for_overlap: bool = False
+    # one stage: a queue that formed entirely while the model was idle is taken about half at a time
+    split_idle_backlog: bool = True
 
     def bucket(self, agents: int) -> int:
         """The padded agent count of a segment with `agents` agents."""
@@ -354,6 +361,12 @@ class Batcher:
             # nothing is being decoded: a batch of everything queued would leave the model process
             # idle while it is decoded and answered, and its clients' next requests would all wait
             # for it; half of it now lets the other half compute while this half is decoded
+            take = min(take, math.ceil(queued / 2))
+        elif (p.split_idle_backlog and not p.split_for_overlap and queued >= 2 * SPLIT_MIN_SEGMENTS
+              and group[0].enqueued >= self._last_done):
+            # everything queued arrived after the last batch ended (group[0] is the oldest job of
+            # all groups): its clients all waited on that batch; half now, so that the event loop
+            # answers these and reads their next requests while the model computes the other half
             take = min(take, math.ceil(queued / 2))
         elif p.half_backlog and group[0].enqueued < self._last_done:
             # a backlog that formed while the model was busy: leave about half of it queued, so the

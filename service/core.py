@@ -175,6 +175,7 @@ class ScoringCore:
                 agent_buckets=runtime.buckets.agents,
                 half_backlog=cfg.half_backlog,
                 split_for_overlap=scorer is not None and not cfg.whole_batches,
+                split_idle_backlog=scorer is None,
             ),
             metrics,
         )

@@ -63,17 +63,17 @@ def test_batches_are_cut_by_estimated_cost_in_agent_rows():
     assert [i for b in batches for i in b] == [f"s{i}" for i in range(14)]
 
 
-def _backlog_batches(half_backlog: bool) -> tuple[list, list]:
-    """One segment computing for 0.2 s while 8 more queue behind it: (batches, answers)."""
+def _backlog_batches(half_backlog: bool, behind: int = 8, cap: int = 8) -> tuple[list, list]:
+    """One segment computing for 0.2 s while `behind` more queue behind it: (batches, answers)."""
 
     async def main():
         rec = _Recorder()
         slow = lambda segs: (time.sleep(0.2), rec(segs))[1]  # noqa: E731
-        b = Batcher(slow, BatchPolicy(8, 1024, 0.0, 100, half_backlog=half_backlog), Metrics())
+        b = Batcher(slow, BatchPolicy(cap, 1024, 0.0, 100, half_backlog=half_backlog), Metrics())
         b.start()
         jobs = b.submit([(_Seg(0), 1)], time.perf_counter() + 30)
         await asyncio.sleep(0.05)  # s0 is computing: the next 8 queue behind it
-        jobs += b.submit([(_Seg(i), 1) for i in range(1, 9)], time.perf_counter() + 30)
+        jobs += b.submit([(_Seg(i), 1) for i in range(1, behind + 1)], time.perf_counter() + 30)
         results = await asyncio.gather(*(b.result(j) for j in jobs))
         b.close()
         await b.drained(5)
@@ -87,6 +87,28 @@ def test_a_backlog_is_taken_whole_by_default():
     assert [r["id"] for r in results] == [f"s{i}" for i in range(9)]
     assert [len(x) for x in batches] == [1, 8]
     assert [i for x in batches for i in x] == [f"s{i}" for i in range(9)]
+
+
+def test_a_queue_formed_while_the_model_was_idle_is_taken_half_at_a_time():
+    """Everyone's requests at once (all waited on the last batch): two halves, so that the event
+    loop answers one while the model computes the other; under 2 x SPLIT_MIN_SEGMENTS, or with
+    the policy off, one batch. A backlog that formed while the model was busy stays whole."""
+    from service.batcher import SPLIT_MIN_SEGMENTS
+
+    def sizes(n, **kw):
+        batches, results, _ = _once(BatchPolicy(64, 1024, 0.05, 100, **kw), [1] * n)
+        assert [r["id"] for r in results] == [f"s{i}" for i in range(n)]
+        assert [i for x in batches for i in x] == [f"s{i}" for i in range(n)]
+        return [len(x) for x in batches]
+
+    assert sizes(32) == [16, 16]
+    assert sizes(2 * SPLIT_MIN_SEGMENTS + 1) == [9, 8]
+    assert sizes(2 * SPLIT_MIN_SEGMENTS - 1) == [15]
+    assert sizes(64, batch_sizes=(1, 2, 4, 8, 16, 32, 64)) == [32, 32]
+    assert sizes(24, batch_sizes=(1, 2, 4, 8, 16, 32, 64)) == [8, 16]  # half is 12: cut to the size 8
+    assert sizes(32, split_idle_backlog=False) == [32]
+    batches, _ = _backlog_batches(half_backlog=False, behind=20, cap=64)
+    assert [len(x) for x in batches] == [1, 20]
 
 
 def test_half_backlog_takes_a_backlog_half_at_a_time():
@@ -386,7 +408,8 @@ def _split_batches(split: bool, n: int) -> list[list[str]]:
     async def main():
         score = _two_stage(lambda segs: firsts.append([s.id for s in segs]), second)
         sizes = (1, 2, 4, 8, 16, 32, 64)
-        policy = BatchPolicy(64, 1024, 0.0, 100, batch_sizes=sizes, split_for_overlap=split)
+        policy = BatchPolicy(64, 1024, 0.0, 100, batch_sizes=sizes, split_for_overlap=split,
+                             split_idle_backlog=False)  # as ScoringCore sets it for a two-stage scorer
         b = Batcher(score, policy, Metrics())
         b.start()
         jobs = b.submit([(_Seg(i), 1) for i in range(n)], time.perf_counter() + 30)
