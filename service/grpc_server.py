@@ -33,6 +33,16 @@ RETRY_AFTER_KEY = "retry-after-s"  # trailing metadata of RESOURCE_EXHAUSTED: th
 
 
 
+def _let_the_model_thread_run() -> None:
+    """Give up the GIL for a moment (`time.sleep(0)` releases it around a zero sleep). Why:
+    grpc.aio's event loop makes few system calls of its own (gRPC's C threads do the socket
+    I/O), so the model thread, back from onnxruntime or a numpy call that released the GIL,
+    otherwise waits for it until the loop blocks or the 5 ms switch interval passes; the model
+    thread bounds throughput. Called twice per request or stream message (same-run A/B, tiny
+    network: 1.21-1.22x segments/s at 8 and 32 clients; docs/SERVICE.md, "Twelfth pass")."""
+    time.sleep(0)
+
+
 def _request_id(context: grpc.aio.ServicerContext) -> str:
     for key, value in context.invocation_metadata() or ():
         if key.lower() == REQUEST_ID_KEY and value:
@@ -147,9 +157,11 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                     raise InputError.one("segments", f"{n} segments exceed max_segments_per_request={most}")
                 prepared = [self._prepare(m, i) for i, m in enumerate(request.segments)]
             n = len(prepared)
+            _let_the_model_thread_run()
             scored = await self.core.score(prepared, _deadline(self.core, context))
             version = self.core.runtime.version
             response = wire.response_bytes([wire.result_bytes(s, version) for s in scored])
+            _let_the_model_thread_run()
         except ServiceError as exc:  # one row of service.errors' table
             status, message = grpc.StatusCode[exc.code], str(exc)
             if isinstance(exc, InputError):
@@ -192,8 +204,11 @@ class RiskScorer(pb2_grpc.RiskScorerServicer):
                 message = _decode(pb2.Segment, raw, self.core.cfg.max_payload_bytes, "Segment")
                 segment_id = message.id
                 prepared = self._prepare(message, None)
+            _let_the_model_thread_run()
             scored = await self.core.score_one(prepared, deadline)
-            return wire.result_bytes(scored, self.core.runtime.version)
+            result = wire.result_bytes(scored, self.core.runtime.version)
+            _let_the_model_thread_run()
+            return result
         except ServiceError as exc:
             field = exc.field if isinstance(exc, InputError) else ""
             if isinstance(exc, InputError):
