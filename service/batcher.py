@@ -332,6 +332,18 @@ class Batcher:
         p = self.policy
         return max(1, min(p.max_batch_segments, p.max_batch_agents // max(1, group[0].bucket)))
 
+    def _one_batch_would_idle_the_other_side(self, group: collections.deque[Job]) -> bool:
+        """(lock held) Whether a batch of everything queued would leave the other side idle, so
+        that half of it should go now and the rest overlap it. Two stages (split_for_overlap):
+        nothing is being decoded, so the model process would wait while this batch is decoded and
+        answered. One stage (split_idle_backlog): everything queued arrived after the last batch
+        ended (group[0] is the oldest job of all groups), so its clients all waited on that
+        batch, and the event loop would wait while the model computes them all."""
+        p = self.policy
+        if p.split_for_overlap:
+            return not self._computing
+        return p.split_idle_backlog and group[0].enqueued >= self._last_done
+
     def _collect(self) -> list[Job] | None:
         """(lock held) The next batch (jobs of one agent bucket), waiting for work as the module
         docstring says; None when closed and nothing is queued, or when the drain gave up."""
@@ -357,16 +369,7 @@ class Batcher:
                 return []
         take = min(len(group), self._cap(group))
         queued = self._depth  # every queued job, all groups (nothing is being collected besides)
-        if p.split_for_overlap and queued >= 2 * SPLIT_MIN_SEGMENTS and not self._computing:
-            # nothing is being decoded: a batch of everything queued would leave the model process
-            # idle while it is decoded and answered, and its clients' next requests would all wait
-            # for it; half of it now lets the other half compute while this half is decoded
-            take = min(take, math.ceil(queued / 2))
-        elif (p.split_idle_backlog and not p.split_for_overlap and queued >= 2 * SPLIT_MIN_SEGMENTS
-              and group[0].enqueued >= self._last_done):
-            # everything queued arrived after the last batch ended (group[0] is the oldest job of
-            # all groups): its clients all waited on that batch; half now, so that the event loop
-            # answers these and reads their next requests while the model computes the other half
+        if queued >= 2 * SPLIT_MIN_SEGMENTS and self._one_batch_would_idle_the_other_side(group):
             take = min(take, math.ceil(queued / 2))
         elif p.half_backlog and group[0].enqueued < self._last_done:
             # a backlog that formed while the model was busy: leave about half of it queued, so the
