@@ -9,7 +9,9 @@ For each protocol, batching setting and concurrency (closed loop: each of C clie
 segment per request and waits for the answer) it reports throughput (segments/s), client-side
 p50/p99 latency, the mean batch the server formed and its padding waste (padded agent rows /
 all rows computed, from its /metrics), and the server's CPU time per segment (utime + stime of
-the server processes from /proc, all threads). References, measured right after each run on the
+the server processes from /proc, all threads), with the host's steal during the run (the share
+of the machine's CPU time the hypervisor gave to other guests, from /proc/stat: a row's absolute
+figures under much steal are the host's, not the code's). References, measured right after each run on the
 same segments in batches of that run's mean size padded to the server's buckets, so that each
 ratio compares figures taken under the same machine load:
 
@@ -203,6 +205,29 @@ def cpu_ticks(stat_path: str) -> tuple[str, int]:
     return comm, int(fields[11]) + int(fields[12])
 
 
+def host_ticks(stat_text: str | None = None) -> tuple[int, int]:
+    """(steal, all) clock ticks of the machine's CPUs so far, from /proc/stat's `cpu` line; (0, 0)
+    where it cannot be read. Steal is time the hypervisor gave this VM's runnable CPUs to someone
+    else: on a shared host it comes and goes (on 2026-12-21 it went from about 0 to 20% of the
+    CPU within minutes, and the in-process references ran 2-3x slower meanwhile), so every row
+    carries it and absolute figures (the ms bars) are read against it."""
+    try:
+        text = Path("/proc/stat").read_text() if stat_text is None else stat_text
+    except OSError:
+        return 0, 0
+    fields = text.split("\n", 1)[0].split()
+    if not fields or fields[0] != "cpu" or len(fields) < 9:
+        return 0, 0
+    ticks = [int(f) for f in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    return ticks[7], sum(ticks)
+
+
+def steal_percent(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """Share of the machine's CPU time stolen by the hypervisor between two host_ticks()."""
+    spent = after[1] - before[1]
+    return 100.0 * (after[0] - before[0]) / spent if spent > 0 else float("nan")
+
+
 def with_descendants(pids: list[int]) -> list[int]:
     """`pids` and every live process below them (/proc/<pid>/task/<tid>/children: a child belongs
     to the thread that started it)."""
@@ -371,14 +396,15 @@ class Client:
 
 
 def _summary(server: Server, before: dict, after: dict, cpu: float, lat: list[float], wall: float,
-             errors: int) -> dict[str, float]:
+             errors: int, steal: float) -> dict[str, float]:
     p50, p99 = (float(np.percentile(lat, q)) if lat else float("nan") for q in (50, 99))
-    return _summary_of(before, after, cpu, len(lat), wall, p50, p99, errors)
+    return _summary_of(before, after, cpu, len(lat), wall, p50, p99, errors, steal)
 
 
 def _summary_of(before: dict, after: dict, cpu: float, done: int, wall: float, p50_s: float, p99_s: float,
-                errors: int) -> dict[str, float]:
-    """One run's row: client-side throughput and latency, server-side batches, padding and CPU."""
+                errors: int, steal: float) -> dict[str, float]:
+    """One run's row: client-side throughput and latency, server-side batches, padding and CPU, and
+    the host's steal (% of the machine's CPU time) during the run."""
     batches = after["batch_count"] - before["batch_count"]
     segs = after["batch_sum"] - before["batch_sum"]
     real = after["rows_real"] - before["rows_real"]
@@ -391,6 +417,7 @@ def _summary_of(before: dict, after: dict, cpu: float, done: int, wall: float, p
         "padding": 100.0 * pad / (real + pad) if real + pad else float("nan"),
         "cpu_ms": 1000.0 * cpu / segs if segs else float("nan"),
         "errors": errors,
+        "steal": steal,
     }
 
 
@@ -400,10 +427,10 @@ async def run_level(
     async with Client(protocol, server, segments) as client:
         await client.connections(concurrency)
         await _drive(client.send, client.payloads, min(concurrency, 4), 8, 10)  # warm the connections
-        before, cpu0 = server.stats(), server.cpu_seconds()
+        before, cpu0, host0 = server.stats(), server.cpu_seconds(), host_ticks()
         lat, wall, errors = await _drive(client.send, client.payloads, concurrency, requests, max_seconds)
-        cpu = server.cpu_seconds() - cpu0
-        return _summary(server, before, server.stats(), cpu, lat, wall, errors)
+        cpu, steal = server.cpu_seconds() - cpu0, steal_percent(host0, host_ticks())
+        return _summary(server, before, server.stats(), cpu, lat, wall, errors, steal)
 
 
 async def run_open(
@@ -412,10 +439,10 @@ async def run_open(
     async with Client(protocol, server, segments) as client:
         await client.connections(64)
         await _drive(client.send, client.payloads, 4, 8, 10)
-        before, cpu0 = server.stats(), server.cpu_seconds()
+        before, cpu0, host0 = server.stats(), server.cpu_seconds(), host_ticks()
         lat, wall, errors = await _open_loop(client.send, client.payloads, rate, requests, max_seconds, 64)
-        cpu = server.cpu_seconds() - cpu0
-        return _summary(server, before, server.stats(), cpu, lat, wall, errors)
+        cpu, steal = server.cpu_seconds() - cpu0, steal_percent(host0, host_ticks())
+        return _summary(server, before, server.stats(), cpu, lat, wall, errors, steal)
 
 
 NATIVE_TOOLS = {"http": "wrk", "grpc": "h2load"}
@@ -530,17 +557,17 @@ class NativeLoad:
         log.unlink(missing_ok=True)  # h2load appends to its log
         command = (self._command(protocol, server, clients, seconds, log) if rate is None
                    else self._open_command(protocol, server, rate, seconds, log))
-        before, cpu0 = server.stats(), server.cpu_seconds()
+        before, cpu0, host0 = server.stats(), server.cpu_seconds(), host_ticks()
         out = subprocess.run(command, capture_output=True, text=True, check=True,
                              timeout=seconds + 120).stdout
-        cpu = server.cpu_seconds() - cpu0
+        cpu, steal = server.cpu_seconds() - cpu0, steal_percent(host0, host_ticks())
         after = server.stats()
         failed = after[f"failed_{protocol}"] - before[f"failed_{protocol}"]
         if protocol == "http" and rate is None:
             done, wall, p50, p99, errors = _parse_wrk(out)
         else:
             done, wall, p50, p99, errors = _parse_h2load(out, log)
-        return _summary_of(before, after, cpu, done, wall, p50, p99, max(errors, int(failed)))
+        return _summary_of(before, after, cpu, done, wall, p50, p99, max(errors, int(failed)), steal)
 
 
 _WRK_UNITS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "m": 60.0}
@@ -747,6 +774,7 @@ def main() -> None:
     half: list[dict] = []
     workers: list[dict] = []
     freeze_client_heap()
+    args.host_start = host_ticks()
     try:
         run_phases(
             args, model, segments, reference, settings, on, levels, protocols, skip, rows, half, workers
@@ -790,6 +818,10 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
                     row.update(protocol=protocol, batching=name, concurrency=c)
                     measured[(name, protocol, c)] = row
                     _print_row(row)
+                if "on" in runs and "off" in runs:  # each repeat's two servers ran one after the other
+                    measured[("on", protocol, c)]["paired_on_off"] = [
+                        a["throughput"] / b["throughput"]
+                        for a, b in zip(runs["on"], runs["off"], strict=True)]
             if "on" in servers and "half-load" not in skip:
                 for h in _half_load(args, servers["on"], protocol, segments, max(levels)):
                     half.append(h)
@@ -873,38 +905,43 @@ def _print_row(row: dict) -> None:
         f"p50 {row['p50_ms']:.1f} ms, p99 {row['p99_ms']:.1f} ms, "
         f"batch {row['mean_batch']:.1f}, "
         f"padding {row['padding']:.0f}%, server cpu {row['cpu_ms']:.2f} ms/seg, "
-        f"overhead {row['overhead_ms']:.2f} ms/seg, errors {row['errors']:.0f}",
+        f"overhead {row['overhead_ms']:.2f} ms/seg, errors {row['errors']:.0f}, "
+        f"host steal {row['steal']:.0f}%",
         flush=True,
     )
 
 
 def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: argparse.Namespace) -> None:
     print()
-    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; host steal over "
+          f"the whole run {steal_percent(args.host_start, host_ticks()):.1f}% of the CPU time (each row's "
+          "own in its last column; rows with more are slowed by the host, not by the code)")
     print(
         "| protocol | batching | clients | segments/s | p50 ms | p99 ms | mean batch | padding | "
         "onnxruntime alone (seg/s) | of that | pipeline in-process (seg/s) | of that | "
         "server CPU ms/seg | onnxruntime CPU ms/seg | overhead ms/seg | pipeline CPU ms/seg | "
-        "server minus pipeline ms/seg |"
+        "server minus pipeline ms/seg | host steal |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['protocol']} | {r['batching']} | {r['concurrency']} | {r['throughput']:.1f} | "
             f"{r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['mean_batch']:.1f} | {r['padding']:.0f}% | "
             f"{r['ceiling']:.1f} | {r['of_ceiling']:.0f}% | {r['pipeline']:.1f} | {r['of_pipeline']:.0f}% | "
             f"{r['cpu_ms']:.2f} | {r['ort_cpu_ms']:.2f} | {r['overhead_ms']:.2f} | "
-            f"{r['pipeline_cpu_ms']:.2f} | {r['service_ms']:.2f} |"
+            f"{r['pipeline_cpu_ms']:.2f} | {r['service_ms']:.2f} | {r['steal']:.0f}% |"
         )
     keyed = {(r["protocol"], r["batching"], r["concurrency"]): r for r in rows}
     pairs = [(p, c) for (p, b, c) in keyed if b == "on" and (p, "off", c) in keyed]
     if pairs:
         print()
-        print("| protocol | clients | batching on (seg/s) | off (seg/s) | on / off |")
-        print("|---|---|---|---|---|")
+        print("| protocol | clients | batching on (seg/s) | off (seg/s) | on / off | "
+              "on / off of each repeat |")
+        print("|---|---|---|---|---|---|")
         for p, c in pairs:
             a, b = keyed[(p, "on", c)]["throughput"], keyed[(p, "off", c)]["throughput"]
-            print(f"| {p} | {c} | {a:.1f} | {b:.1f} | {a / b:.2f} |")
+            paired = " ".join(f"{x:.2f}" for x in keyed[(p, "on", c)].get("paired_on_off", []))
+            print(f"| {p} | {c} | {a:.1f} | {b:.1f} | {a / b:.2f} | {paired} |")
     if half:
         print()
         print("| protocol | arrivals | open-loop rate (half peak, seg/s) | p50 ms | p99 ms | p99 / p50 |")
@@ -952,12 +989,20 @@ def print_bars(rows: list[dict], half: list[dict], workers: list[dict], workers_
     print(f"  1 -> 2 workers >= {workers_bar}x for this model (lowest protocol): "
           f"{min(ratios) if ratios else float('nan'):.2f}x -> "
           f"{verdict(min(ratios) >= workers_bar if ratios else None)}")
-    keyed = {(r["protocol"], r["batching"], r["concurrency"]): r["throughput"] for r in rows}
-    onoff = [
-        v / keyed[(p, "off", c)] for (p, b, c), v in keyed.items() if b == "on" and (p, "off", c) in keyed
-    ]
+    keyed = {(r["protocol"], r["batching"], r["concurrency"]): r for r in rows}
+    onoff = {
+        (p, c): (r["throughput"] / keyed[(p, "off", c)]["throughput"], r.get("paired_on_off", []))
+        for (p, b, c), r in keyed.items() if b == "on" and (p, "off", c) in keyed
+    }
+    worst = min(onoff, key=lambda k: onoff[k][0]) if onoff else None
+    low, paired = onoff[worst] if worst else (float("nan"), [])
+    # a loss that not every repeat shows is within the spread two servers of the same code show here
+    # (docs/SERVICE.md, "Twelfth pass": batching on vs off at one client, three servers side by side)
+    every = (f"; every repeat lost ({worst[0]}, {worst[1]} clients)" if paired and max(paired) < 1.0
+             else f"; repeats {min(paired):.2f}-{max(paired):.2f} ({worst[0]}, {worst[1]} clients)"
+             if paired else "")
     print(f"  batching on >= off at every concurrency (lowest on/off): "
-          f"{min(onoff) if onoff else float('nan'):.2f} -> {verdict(min(onoff) >= 1.0 if onoff else None)}")
+          f"{low:.2f} -> {verdict(low >= 1.0 if onoff else None)}{every}")
     for arrivals in dict.fromkeys(h["arrivals"] for h in half) or [ARRIVALS_POISSON]:
         tails = [h["p99_ms"] / h["p50_ms"] for h in half if h["arrivals"] == arrivals]
         worst = max(tails) if tails else float("nan")

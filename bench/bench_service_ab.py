@@ -10,7 +10,9 @@ checkout's with extra options (`--also`, to tell one change from another), all s
 and loaded in turn, run by run (the order reversed every other repeat), so that a change in the
 machine's speed falls on all alike. Loads: wrk (HTTP) and h2load (gRPC) when installed, sending
 the median-sized real segment, else bench_service's Python client over all the segments. Prints
-medians over `--repeats` and each server's ratio to the reference.
+medians over `--repeats` and each server's ratio to the reference: the ratio of the medians, and
+"paired", the median of each repeat's ratio to the reference run beside it (steadier where the
+machine's speed moves between repeats), with the host's steal during the runs.
 """
 
 from __future__ import annotations
@@ -117,18 +119,23 @@ def print_table(runs, servers, protocols, clients) -> None:
     def med(rs, key):
         return statistics.median(r[key] for r in rs)
 
-    print("\n| protocol | clients | server | segments/s | vs reference | server CPU ms/seg | vs reference "
-          "| p50 ms | mean batch | padding |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    def paired(rs, ref, key):  # each repeat's ratio to the reference's run next to it
+        return statistics.median(r[key] / q[key] for r, q in zip(rs, ref, strict=True))
+
+    print("\n| protocol | clients | server | segments/s | vs reference | paired | server CPU ms/seg "
+          "| vs reference | paired | p50 ms | mean batch | padding | host steal |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for protocol in protocols:
         for c in clients:
             ref = runs[(protocol, c, "reference")]
             for name in servers:
                 rs = runs[(protocol, c, name)]
                 print(f"| {protocol} | {c} | {name} | {med(rs, 'throughput'):.1f} | "
-                      f"{med(rs, 'throughput') / med(ref, 'throughput'):.2f} | {med(rs, 'cpu_ms'):.2f} | "
-                      f"{med(rs, 'cpu_ms') / med(ref, 'cpu_ms'):.2f} | {med(rs, 'p50_ms'):.1f} | "
-                      f"{med(rs, 'mean_batch'):.1f} | {med(rs, 'padding'):.0f}% |")
+                      f"{med(rs, 'throughput') / med(ref, 'throughput'):.2f} | "
+                      f"{paired(rs, ref, 'throughput'):.2f} | {med(rs, 'cpu_ms'):.2f} | "
+                      f"{med(rs, 'cpu_ms') / med(ref, 'cpu_ms'):.2f} | {paired(rs, ref, 'cpu_ms'):.2f} | "
+                      f"{med(rs, 'p50_ms'):.1f} | {med(rs, 'mean_batch'):.1f} | {med(rs, 'padding'):.0f}% | "
+                      f"{med(rs, 'steal'):.0f}% |")
 
 
 if __name__ == "__main__":
