@@ -156,6 +156,17 @@ class Server:
         tick = os.sysconf("SC_CLK_TCK")
         return sum(cpu_ticks(f"/proc/{pid}/stat")[1] for pid in with_descendants(self.pids)) / tick
 
+    def minor_faults(self) -> int:
+        """Minor page faults of the serving processes and their children so far (/proc stat field
+        10): memory the allocator gave back to the kernel and took again (risk_labels.heap)."""
+        total = 0
+        for pid in with_descendants(self.pids):
+            try:
+                total += int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[7])
+            except (OSError, IndexError, ValueError):
+                continue
+        return total
+
     def stats(self) -> dict[str, float]:
         """Counters of the server's /metrics (summed over workers): batch sizes, agent rows, and
         with --model-process the batches decoded in the worker, in the child and alone."""
@@ -396,15 +407,15 @@ class Client:
 
 
 def _summary(server: Server, before: dict, after: dict, cpu: float, lat: list[float], wall: float,
-             errors: int, steal: float) -> dict[str, float]:
+             errors: int, steal: float, faults: int) -> dict[str, float]:
     p50, p99 = (float(np.percentile(lat, q)) if lat else float("nan") for q in (50, 99))
-    return _summary_of(before, after, cpu, len(lat), wall, p50, p99, errors, steal)
+    return _summary_of(before, after, cpu, len(lat), wall, p50, p99, errors, steal, faults)
 
 
 def _summary_of(before: dict, after: dict, cpu: float, done: int, wall: float, p50_s: float, p99_s: float,
-                errors: int, steal: float) -> dict[str, float]:
-    """One run's row: client-side throughput and latency, server-side batches, padding and CPU, and
-    the host's steal (% of the machine's CPU time) during the run."""
+                errors: int, steal: float, faults: int) -> dict[str, float]:
+    """One run's row: client-side throughput and latency, server-side batches, padding, CPU and
+    minor page faults, and the host's steal (% of the machine's CPU time) during the run."""
     batches = after["batch_count"] - before["batch_count"]
     segs = after["batch_sum"] - before["batch_sum"]
     real = after["rows_real"] - before["rows_real"]
@@ -418,6 +429,7 @@ def _summary_of(before: dict, after: dict, cpu: float, done: int, wall: float, p
         "cpu_ms": 1000.0 * cpu / segs if segs else float("nan"),
         "errors": errors,
         "steal": steal,
+        "faults": faults / segs if segs else float("nan"),
     }
 
 
@@ -427,10 +439,12 @@ async def run_level(
     async with Client(protocol, server, segments) as client:
         await client.connections(concurrency)
         await _drive(client.send, client.payloads, min(concurrency, 4), 8, 10)  # warm the connections
-        before, cpu0, host0 = server.stats(), server.cpu_seconds(), host_ticks()
+        before, cpu0 = server.stats(), server.cpu_seconds()
+        host0, faults0 = host_ticks(), server.minor_faults()
         lat, wall, errors = await _drive(client.send, client.payloads, concurrency, requests, max_seconds)
         cpu, steal = server.cpu_seconds() - cpu0, steal_percent(host0, host_ticks())
-        return _summary(server, before, server.stats(), cpu, lat, wall, errors, steal)
+        faults = server.minor_faults() - faults0
+        return _summary(server, before, server.stats(), cpu, lat, wall, errors, steal, faults)
 
 
 async def run_open(
@@ -439,10 +453,12 @@ async def run_open(
     async with Client(protocol, server, segments) as client:
         await client.connections(64)
         await _drive(client.send, client.payloads, 4, 8, 10)
-        before, cpu0, host0 = server.stats(), server.cpu_seconds(), host_ticks()
+        before, cpu0 = server.stats(), server.cpu_seconds()
+        host0, faults0 = host_ticks(), server.minor_faults()
         lat, wall, errors = await _open_loop(client.send, client.payloads, rate, requests, max_seconds, 64)
         cpu, steal = server.cpu_seconds() - cpu0, steal_percent(host0, host_ticks())
-        return _summary(server, before, server.stats(), cpu, lat, wall, errors, steal)
+        faults = server.minor_faults() - faults0
+        return _summary(server, before, server.stats(), cpu, lat, wall, errors, steal, faults)
 
 
 NATIVE_TOOLS = {"http": "wrk", "grpc": "h2load"}
@@ -557,17 +573,20 @@ class NativeLoad:
         log.unlink(missing_ok=True)  # h2load appends to its log
         command = (self._command(protocol, server, clients, seconds, log) if rate is None
                    else self._open_command(protocol, server, rate, seconds, log))
-        before, cpu0, host0 = server.stats(), server.cpu_seconds(), host_ticks()
+        before, cpu0 = server.stats(), server.cpu_seconds()
+        host0, faults0 = host_ticks(), server.minor_faults()
         out = subprocess.run(command, capture_output=True, text=True, check=True,
                              timeout=seconds + 120).stdout
         cpu, steal = server.cpu_seconds() - cpu0, steal_percent(host0, host_ticks())
+        faults = server.minor_faults() - faults0
         after = server.stats()
         failed = after[f"failed_{protocol}"] - before[f"failed_{protocol}"]
         if protocol == "http" and rate is None:
             done, wall, p50, p99, errors = _parse_wrk(out)
         else:
             done, wall, p50, p99, errors = _parse_h2load(out, log)
-        return _summary_of(before, after, cpu, done, wall, p50, p99, max(errors, int(failed)), steal)
+        return _summary_of(before, after, cpu, done, wall, p50, p99, max(errors, int(failed)), steal,
+                           faults)
 
 
 _WRK_UNITS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "m": 60.0}

@@ -123,8 +123,8 @@ def print_table(runs, servers, protocols, clients) -> None:
         return statistics.median(r[key] / q[key] for r, q in zip(rs, ref, strict=True))
 
     print("\n| protocol | clients | server | segments/s | vs reference | paired | server CPU ms/seg "
-          "| vs reference | paired | p50 ms | mean batch | padding | host steal |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| vs reference | paired | p50 ms | mean batch | padding | page faults/seg | host steal |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for protocol in protocols:
         for c in clients:
             ref = runs[(protocol, c, "reference")]
@@ -135,7 +135,7 @@ def print_table(runs, servers, protocols, clients) -> None:
                       f"{paired(rs, ref, 'throughput'):.2f} | {med(rs, 'cpu_ms'):.2f} | "
                       f"{med(rs, 'cpu_ms') / med(ref, 'cpu_ms'):.2f} | {paired(rs, ref, 'cpu_ms'):.2f} | "
                       f"{med(rs, 'p50_ms'):.1f} | {med(rs, 'mean_batch'):.1f} | {med(rs, 'padding'):.0f}% | "
-                      f"{med(rs, 'steal'):.0f}% |")
+                      f"{med(rs, 'faults'):.1f} | {med(rs, 'steal'):.0f}% |")
 
 
 if __name__ == "__main__":
