@@ -871,11 +871,14 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
 
 
 def _take_turns(servers: dict, repeats: int, run) -> dict:
-    """{name: [run(server) for each repeat]}, the servers taking turns within each repeat."""
+    """{name: [run(server) for each repeat]}, the servers taking turns within each repeat, in the
+    reverse order every other repeat (as bench_service_ab does), so that going first or second in
+    a pair is no one server's lot (with the order fixed, gRPC's batching on / off at one client,
+    where both take the same path, read 0.88-0.95 run after run)."""
     runs: dict = {name: [] for name in servers}
-    for _ in range(repeats):
-        for name, server in servers.items():
-            runs[name].append(run(server))
+    for rep in range(repeats):
+        for name in list(servers) if rep % 2 == 0 else list(servers)[::-1]:
+            runs[name].append(run(servers[name]))
     return runs
 
 
