@@ -150,22 +150,16 @@ class Server:
             raise TimeoutError("server not ready")
         return self
 
-    def cpu_seconds(self) -> float:
-        """utime + stime of the serving processes and their children (a --model-process worker's
-        model process), all their threads, seconds."""
-        tick = os.sysconf("SC_CLK_TCK")
-        return sum(cpu_ticks(f"/proc/{pid}/stat")[1] for pid in with_descendants(self.pids)) / tick
-
-    def minor_faults(self) -> int:
-        """Minor page faults of the serving processes and their children so far (/proc stat field
-        10): memory the allocator gave back to the kernel and took again (risk_labels.heap)."""
-        total = 0
+    def snapshot(self) -> dict[str, Any]:
+        """What a run's row is the difference of: the server's /metrics counters (`stats`), the
+        utime + stime (s) and minor page faults of the serving processes and their children (a
+        --model-process worker's model process), all their threads, and the host's ticks."""
+        cpu = faults = 0
         for pid in with_descendants(self.pids):
-            try:
-                total += int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[7])
-            except (OSError, IndexError, ValueError):
-                continue
-        return total
+            _comm, ticks, minflt = proc_stat(f"/proc/{pid}/stat")
+            cpu, faults = cpu + ticks, faults + minflt
+        return {"stats": self.stats(), "cpu_s": cpu / os.sysconf("SC_CLK_TCK"), "faults": faults,
+                "host": host_ticks()}
 
     def stats(self) -> dict[str, float]:
         """Counters of the server's /metrics (summed over workers): batch sizes, agent rows, and
@@ -204,16 +198,22 @@ class Server:
         Path(self.log.name).unlink(missing_ok=True)
 
 
-def cpu_ticks(stat_path: str) -> tuple[str, int]:
-    """(comm, utime + stime in clock ticks) from a /proc stat file of a process or a thread;
-    ("", 0) once it is gone."""
+def proc_stat(stat_path: str) -> tuple[str, int, int]:
+    """(comm, utime + stime in clock ticks, minor page faults) from a /proc stat file of a process
+    or a thread; ("", 0, 0) once it is gone."""
     try:
         stat = Path(stat_path).read_text()
     except OSError:
-        return "", 0
+        return "", 0, 0
     comm, rest = stat.split("(", 1)[1].rsplit(")", 1)
     fields = rest.split()
-    return comm, int(fields[11]) + int(fields[12])
+    return comm, int(fields[11]) + int(fields[12]), int(fields[7])
+
+
+def cpu_ticks(stat_path: str) -> tuple[str, int]:
+    """(comm, utime + stime in clock ticks) of a /proc stat file; ("", 0) once it is gone."""
+    comm, ticks, _faults = proc_stat(stat_path)
+    return comm, ticks
 
 
 def host_ticks(stat_text: str | None = None) -> tuple[int, int]:
@@ -406,20 +406,22 @@ class Client:
                 await ch.close()
 
 
-def _summary(server: Server, before: dict, after: dict, cpu: float, lat: list[float], wall: float,
-             errors: int, steal: float, faults: int) -> dict[str, float]:
+def _summary(before: dict, after: dict, lat: list[float], wall: float, errors: int) -> dict[str, float]:
     p50, p99 = (float(np.percentile(lat, q)) if lat else float("nan") for q in (50, 99))
-    return _summary_of(before, after, cpu, len(lat), wall, p50, p99, errors, steal, faults)
+    return _summary_of(before, after, len(lat), wall, p50, p99, errors)
 
 
-def _summary_of(before: dict, after: dict, cpu: float, done: int, wall: float, p50_s: float, p99_s: float,
-                errors: int, steal: float, faults: int) -> dict[str, float]:
-    """One run's row: client-side throughput and latency, server-side batches, padding, CPU and
-    minor page faults, and the host's steal (% of the machine's CPU time) during the run."""
-    batches = after["batch_count"] - before["batch_count"]
-    segs = after["batch_sum"] - before["batch_sum"]
-    real = after["rows_real"] - before["rows_real"]
-    pad = after["rows_padding"] - before["rows_padding"]
+def _summary_of(before: dict, after: dict, done: int, wall: float, p50_s: float, p99_s: float,
+                errors: int) -> dict[str, float]:
+    """One run's row from the server's snapshots before and after it (Server.snapshot):
+    client-side throughput and latency, server-side batches, padding, CPU and minor page faults,
+    and the host's steal (% of the machine's CPU time) during the run."""
+    b, a = before["stats"], after["stats"]
+    batches = a["batch_count"] - b["batch_count"]
+    segs = a["batch_sum"] - b["batch_sum"]
+    real = a["rows_real"] - b["rows_real"]
+    pad = a["rows_padding"] - b["rows_padding"]
+    cpu, faults = after["cpu_s"] - before["cpu_s"], after["faults"] - before["faults"]
     return {
         "throughput": done / wall,
         "p50_ms": 1000 * p50_s,
@@ -428,7 +430,7 @@ def _summary_of(before: dict, after: dict, cpu: float, done: int, wall: float, p
         "padding": 100.0 * pad / (real + pad) if real + pad else float("nan"),
         "cpu_ms": 1000.0 * cpu / segs if segs else float("nan"),
         "errors": errors,
-        "steal": steal,
+        "steal": steal_percent(before["host"], after["host"]),
         "faults": faults / segs if segs else float("nan"),
     }
 
@@ -439,12 +441,9 @@ async def run_level(
     async with Client(protocol, server, segments) as client:
         await client.connections(concurrency)
         await _drive(client.send, client.payloads, min(concurrency, 4), 8, 10)  # warm the connections
-        before, cpu0 = server.stats(), server.cpu_seconds()
-        host0, faults0 = host_ticks(), server.minor_faults()
+        before = server.snapshot()
         lat, wall, errors = await _drive(client.send, client.payloads, concurrency, requests, max_seconds)
-        cpu, steal = server.cpu_seconds() - cpu0, steal_percent(host0, host_ticks())
-        faults = server.minor_faults() - faults0
-        return _summary(server, before, server.stats(), cpu, lat, wall, errors, steal, faults)
+        return _summary(before, server.snapshot(), lat, wall, errors)
 
 
 async def run_open(
@@ -453,12 +452,9 @@ async def run_open(
     async with Client(protocol, server, segments) as client:
         await client.connections(64)
         await _drive(client.send, client.payloads, 4, 8, 10)
-        before, cpu0 = server.stats(), server.cpu_seconds()
-        host0, faults0 = host_ticks(), server.minor_faults()
+        before = server.snapshot()
         lat, wall, errors = await _open_loop(client.send, client.payloads, rate, requests, max_seconds, 64)
-        cpu, steal = server.cpu_seconds() - cpu0, steal_percent(host0, host_ticks())
-        faults = server.minor_faults() - faults0
-        return _summary(server, before, server.stats(), cpu, lat, wall, errors, steal, faults)
+        return _summary(before, server.snapshot(), lat, wall, errors)
 
 
 NATIVE_TOOLS = {"http": "wrk", "grpc": "h2load"}
@@ -573,20 +569,16 @@ class NativeLoad:
         log.unlink(missing_ok=True)  # h2load appends to its log
         command = (self._command(protocol, server, clients, seconds, log) if rate is None
                    else self._open_command(protocol, server, rate, seconds, log))
-        before, cpu0 = server.stats(), server.cpu_seconds()
-        host0, faults0 = host_ticks(), server.minor_faults()
+        before = server.snapshot()
         out = subprocess.run(command, capture_output=True, text=True, check=True,
                              timeout=seconds + 120).stdout
-        cpu, steal = server.cpu_seconds() - cpu0, steal_percent(host0, host_ticks())
-        faults = server.minor_faults() - faults0
-        after = server.stats()
-        failed = after[f"failed_{protocol}"] - before[f"failed_{protocol}"]
+        after = server.snapshot()
+        failed = after["stats"][f"failed_{protocol}"] - before["stats"][f"failed_{protocol}"]
         if protocol == "http" and rate is None:
             done, wall, p50, p99, errors = _parse_wrk(out)
         else:
             done, wall, p50, p99, errors = _parse_h2load(out, log)
-        return _summary_of(before, after, cpu, done, wall, p50, p99, max(errors, int(failed)), steal,
-                           faults)
+        return _summary_of(before, after, done, wall, p50, p99, max(errors, int(failed)))
 
 
 _WRK_UNITS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "m": 60.0}
@@ -1020,9 +1012,11 @@ def print_bars(rows: list[dict], half: list[dict], workers: list[dict], workers_
     low, paired = onoff[worst] if worst else (float("nan"), [])
     # a loss that not every repeat shows is within the spread two servers of the same code show here
     # (docs/SERVICE.md, "Twelfth pass": batching on vs off at one client, three servers side by side)
-    every = (f"; every repeat lost ({worst[0]}, {worst[1]} clients)" if paired and max(paired) < 1.0
-             else f"; repeats {min(paired):.2f}-{max(paired):.2f} ({worst[0]}, {worst[1]} clients)"
-             if paired else "")
+    every = ""
+    if paired:
+        where = f"({worst[0]}, {worst[1]} clients)"
+        every = (f"; every repeat lost {where}" if max(paired) < 1.0
+                 else f"; repeats {min(paired):.2f}-{max(paired):.2f} {where}")
     print(f"  batching on >= off at every concurrency (lowest on/off): "
           f"{low:.2f} -> {verdict(low >= 1.0 if onoff else None)}{every}")
     for arrivals in dict.fromkeys(h["arrivals"] for h in half) or [ARRIVALS_POISSON]:

@@ -32,7 +32,6 @@ REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
 RETRY_AFTER_KEY = "retry-after-s"  # trailing metadata of RESOURCE_EXHAUSTED: the estimated wait, s
 
 
-
 def _let_the_model_thread_run() -> None:
     """Give up the GIL for a moment (`time.sleep(0)` releases it around a zero sleep). Why:
     grpc.aio's event loop makes few system calls of its own (gRPC's C threads do the socket
