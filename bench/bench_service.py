@@ -27,7 +27,9 @@ service layer alone). Also printed: batching on / off per concurrency, p50/p99 a
 load (open loops at half the closed-loop throughput at the highest concurrency, measured right
 before each open loop: Poisson arrivals from this process and, with the native tools, h2load's
 fixed rate over 16 interleaved connections; bench/tail_bound.py gives the floor that Poisson
-arrivals alone set), and 1 vs 2 workers (`--workers 2`, batching on). Figures are medians of
+arrivals alone set), and 1 vs 2 workers (`--workers 2`, batching on), with the cores each run
+kept busy (segments/s x CPU per segment of the server and of the load generator: wrk / h2load
+or this process) and so the most a second worker can add on this machine. Figures are medians of
 --repeats runs; the servers compared (on / off, 1 / 2 workers) run side by side and take turns
 run by run. Closed loops come from wrk (HTTP) and h2load (gRPC) when both are installed
 (`apt-get install wrk nghttp2-client`; `--load-generator`), which barely use CPU, each sending
@@ -48,6 +50,7 @@ import json
 import math
 import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -153,13 +156,15 @@ class Server:
     def snapshot(self) -> dict[str, Any]:
         """What a run's row is the difference of: the server's /metrics counters (`stats`), the
         utime + stime (s) and minor page faults of the serving processes and their children (a
-        --model-process worker's model process), all their threads, and the host's ticks."""
+        --model-process worker's model process), all their threads, the host's ticks, and the
+        CPU time of the load: this process (the Python client) and its finished children (wrk,
+        h2load; the servers are reaped only when stopped)."""
         cpu = faults = 0
         for pid in with_descendants(self.pids):
             _comm, ticks, minflt = proc_stat(f"/proc/{pid}/stat")
             cpu, faults = cpu + ticks, faults + minflt
         return {"stats": self.stats(), "cpu_s": cpu / os.sysconf("SC_CLK_TCK"), "faults": faults,
-                "host": host_ticks()}
+                "host": host_ticks(), "load_cpu_s": load_cpu_s()}
 
     def stats(self) -> dict[str, float]:
         """Counters of the server's /metrics (summed over workers): batch sizes, agent rows, and
@@ -237,6 +242,12 @@ def steal_percent(before: tuple[int, int], after: tuple[int, int]) -> float:
     """Share of the machine's CPU time stolen by the hypervisor between two host_ticks()."""
     spent = after[1] - before[1]
     return 100.0 * (after[0] - before[0]) / spent if spent > 0 else float("nan")
+
+
+def load_cpu_s() -> float:
+    """CPU seconds of this process and of its children that have ended (wrk and h2load runs)."""
+    mine, ended = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return mine.ru_utime + mine.ru_stime + ended.ru_utime + ended.ru_stime
 
 
 def with_descendants(pids: list[int]) -> list[int]:
@@ -432,6 +443,7 @@ def _summary_of(before: dict, after: dict, done: int, wall: float, p50_s: float,
         "errors": errors,
         "steal": steal_percent(before["host"], after["host"]),
         "faults": faults / segs if segs else float("nan"),
+        "load_cpu_ms": 1000.0 * (after["load_cpu_s"] - before["load_cpu_s"]) / done if done else float("nan"),
     }
 
 
@@ -966,13 +978,39 @@ def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: 
     if workers:
         print()
         c = args.workers_concurrency
-        print(f"| protocol | 1 worker (seg/s) | 2 workers (seg/s) | 2 / 1 | clients {c} |")
-        print("|---|---|---|---|---|")
-        by = {(w["protocol"], w["workers"]): w["throughput"] for w in workers}
+        print(f"| protocol | 1 worker (seg/s) | 2 workers (seg/s) | 2 / 1 | cores busy, 1 worker: server + "
+              f"load generator | 2 workers | host steal, 2 workers | most 2 workers can gain on "
+              f"{os.cpu_count()} cores | clients {c} |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        by = {(w["protocol"], w["workers"]): w for w in workers}
         for p in dict.fromkeys(w["protocol"] for w in workers):
             if (p, 1) in by and (p, 2) in by:
-                print(f"| {p} | {by[(p, 1)]:.1f} | {by[(p, 2)]:.1f} | {by[(p, 2)] / by[(p, 1)]:.2f} | |")
+                one, two = by[(p, 1)], by[(p, 2)]
+                gain = two["throughput"] / one["throughput"]
+                print(f"| {p} | {one['throughput']:.1f} | {two['throughput']:.1f} | {gain:.2f} | "
+                      f"{_cores_text(one)} | {_cores_text(two)} | {two['steal']:.0f}% | "
+                      f"{workers_ceiling(one, steal_percent=two['steal']):.2f} | |")
     print_bars(rows, half, workers, workers_bar=1.7 if "tiny" in Path(args.model).name else 1.4)
+
+
+def busy_cores(row: dict) -> tuple[float, float]:
+    """(server, load generator) cores a run kept busy: segments/s x CPU seconds per segment."""
+    return row["throughput"] * row["cpu_ms"] / 1000.0, row["throughput"] * row["load_cpu_ms"] / 1000.0
+
+
+def workers_ceiling(one_worker: dict, cores: int | None = None, steal_percent: float = 0.0) -> float:
+    """The most that more workers can multiply a one-worker run's throughput by on `cores` cores
+    (less the share the host steals) at the same CPU per segment, server and load generator: a
+    worker whose event loop and model thread run on two cores at once already keeps more than
+    one busy, and the rest is all the others can have."""
+    server, load = busy_cores(one_worker)
+    steal = steal_percent if math.isfinite(steal_percent) else 0.0
+    return (cores or os.cpu_count() or 1) * (1.0 - steal / 100.0) / (server + load)
+
+
+def _cores_text(row: dict) -> str:
+    server, load = busy_cores(row)
+    return f"{server + load:.2f} = {server:.2f} + {load:.2f}"
 
 
 def print_bars(rows: list[dict], half: list[dict], workers: list[dict], workers_bar: float) -> None:
@@ -998,11 +1036,16 @@ def print_bars(rows: list[dict], half: list[dict], workers: list[dict], workers_
                     default=float("nan"))
     print(f"  throughput >= 85% of the in-process pipeline at >= 8 clients (lowest row): {low:.0f}% -> "
           f"{verdict(low >= 85 if share else None)}   (of onnxruntime alone: {ort_share:.0f}%)")
-    by = {(w["protocol"], w["workers"]): w["throughput"] for w in workers}
-    ratios = [by[(p, 2)] / by[(p, 1)] for p in ("http", "grpc") if (p, 1) in by and (p, 2) in by]
+    by = {(w["protocol"], w["workers"]): w for w in workers}
+    ratios = {p: by[(p, 2)]["throughput"] / by[(p, 1)]["throughput"]
+              for p in ("http", "grpc") if (p, 1) in by and (p, 2) in by}
+    low_p = min(ratios, key=ratios.get) if ratios else None
+    ceiling = (f"   (the one-worker run kept {sum(busy_cores(by[(low_p, 1)])):.2f} of {os.cpu_count()} cores "
+               f"busy: at most {workers_ceiling(by[(low_p, 1)], steal_percent=by[(low_p, 2)]['steal']):.2f}x)"
+               ) if low_p else ""
     print(f"  1 -> 2 workers >= {workers_bar}x for this model (lowest protocol): "
-          f"{min(ratios) if ratios else float('nan'):.2f}x -> "
-          f"{verdict(min(ratios) >= workers_bar if ratios else None)}")
+          f"{ratios[low_p] if low_p else float('nan'):.2f}x -> "
+          f"{verdict(ratios[low_p] >= workers_bar if low_p else None)}{ceiling}")
     keyed = {(r["protocol"], r["batching"], r["concurrency"]): r for r in rows}
     onoff = {
         (p, c): (r["throughput"] / keyed[(p, "off", c)]["throughput"], r.get("paired_on_off", []))

@@ -13,6 +13,13 @@ the median-sized real segment, else bench_service's Python client over all the s
 medians over `--repeats` and each server's ratio to the reference: the ratio of the medians, and
 "paired", the median of each repeat's ratio to the reference run beside it (steadier where the
 machine's speed moves between repeats), with the host's steal during the runs.
+
+With `--restart` every repeat starts fresh server processes (all at once, loaded only once all
+are ready) and stops them after it: one server process keeps a speed of its own for minutes
+(two of the same code and options differed by 1.06 paired at one client, repeat after repeat),
+so pairing within a run cancels the machine's drift but not that; over fresh processes it
+averages out, and the spread of the A/A pair (`--reference-src` this checkout) shows how much
+of a difference is left to chance.
 """
 
 from __future__ import annotations
@@ -47,6 +54,8 @@ def main() -> None:
                     "compare two trees with an option on)")
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each run")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--restart", action="store_true",
+                    help="fresh server processes for every repeat (a process's own speed averages out)")
     ap.add_argument("--load-generator", choices=("auto", "native", "python"), default="auto")
     ap.add_argument("--open-rate", type=float, default=0.0,
                     help="also open loops at this many segments/s: Poisson arrivals from this process and, "
@@ -65,17 +74,34 @@ def main() -> None:
     setups = {"reference": (args.reference_src, common), "this checkout": (HERE.parent, common)}
     if args.also:
         setups[f"this checkout {args.also}"] = (HERE.parent, common + shlex.split(args.also))
-    servers = {name: bench_service.Server(model, extra, repo=tree) for name, (tree, extra) in setups.items()}
+
+    def start_all() -> dict[str, bench_service.Server]:
+        started: dict[str, bench_service.Server] = {}
+        try:
+            for name, (tree, extra) in setups.items():
+                started[name] = bench_service.Server(model, extra, repo=tree)
+            for server in started.values():
+                server.wait_ready()
+        except BaseException:
+            _stop(started)
+            raise
+        return started
+
     bench_service.freeze_client_heap()
     clients = [int(c) for c in args.clients.split(",")]
     protocols = args.protocols.split(",")
     runs: dict[tuple[str, int, str], list[dict[str, float]]] = {}
+    servers: dict[str, bench_service.Server] = {}
     try:
-        for server in servers.values():
-            server.wait_ready()
+        servers = start_all()
         print(f"model {model.name}, {'wrk / h2load, the median segment' if load else 'Python client'}, "
-              f"{args.repeats} x {args.seconds:g} s per cell; start {time.strftime('%H:%M:%S')}", flush=True)
+              f"{args.repeats} x {args.seconds:g} s per cell"
+              f"{', fresh server processes every repeat' if args.restart else ''}; "
+              f"start {time.strftime('%H:%M:%S')}", flush=True)
         for rep in range(args.repeats):
+            if args.restart and rep > 0:
+                _stop(servers)
+                servers = start_all()
             order = list(servers) if rep % 2 == 0 else list(servers)[::-1]
             for protocol in protocols:
                 for c in clients:
@@ -92,13 +118,17 @@ def main() -> None:
                             load.run_open(protocol, servers[name], rate, args.seconds))
             print(f"  repeat {rep + 1} of {args.repeats} done {time.strftime('%H:%M:%S')}", flush=True)
     finally:
-        for server in servers.values():
-            server.stop()
+        _stop(servers)
         if load is not None:
             load.close()
-    print_table(runs, servers, protocols, clients)
+    print_table(runs, list(setups), protocols, clients)
     if args.open_rate > 0:
-        print_open_table(runs, servers, protocols, args.open_rate)
+        print_open_table(runs, list(setups), protocols, args.open_rate)
+
+
+def _stop(servers: dict[str, bench_service.Server]) -> None:
+    for server in servers.values():
+        server.stop()
 
 
 def print_open_table(runs, servers, protocols, rate: float) -> None:
