@@ -230,21 +230,57 @@ class Batcher:
 
     async def result(self, job: Job) -> dict[str, Any]:
         """Wait for the job; DeadlineExceeded when its deadline passes while it is still queued."""
+        (outcome,) = await self.results([job])
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
+
+    async def results(self, jobs: Sequence[Job]) -> list[Any]:
+        """Every job's result or exception, in order. A job still queued when its deadline passes
+        is answered DeadlineExceeded and never computed; one being computed by then is waited
+        for (moments away). If the caller is cancelled, the jobs not taken yet are abandoned
+        (skipped when their batch is cut).
+
+        Why not asyncio.gather over wait_for(shield(future)) per job: that is a task, two more
+        futures and a timer per segment on the event loop (about 30 us against 10 for the one
+        timer per deadline and plain awaits here)."""
+        loop = asyncio.get_running_loop()
+        now = time.perf_counter()
+        by_deadline: dict[float, list[Job]] = {}
+        for job in jobs:
+            by_deadline.setdefault(job.deadline, []).append(job)
+        timers = []
+        for deadline, due in by_deadline.items():
+            if deadline <= now:
+                self._expire_waiting(due)
+            else:
+                timers.append(loop.call_later(deadline - now, self._expire_waiting, due))
         try:
-            remaining = job.deadline - time.perf_counter()
-            if remaining <= 0 and job.state == QUEUED:
-                raise TimeoutError
-            return await asyncio.wait_for(asyncio.shield(job.future), timeout=max(remaining, 0.0))
-        except TimeoutError:
+            out: list[Any] = []
+            for job in jobs:
+                try:
+                    out.append(await job.future)  # only this call awaits it (and cancels it below)
+                except Exception as exc:  # noqa: BLE001 - the caller takes each job's error
+                    out.append(exc)
+            return out
+        except asyncio.CancelledError:
+            for job in jobs:  # the caller went away: do not compute for nobody
+                self._settle(job, ABANDONED)
+                job.future.cancel()  # also marks an answered one's error read (asyncio logs unread ones)
+            raise
+        finally:
+            for timer in timers:
+                timer.cancel()
+
+    def _expire_waiting(self, jobs: Sequence[Job]) -> None:
+        """(event loop, at the jobs' deadline) Answer DeadlineExceeded those still queued."""
+        for job in jobs:
             if self._settle(job, ABANDONED):
                 self.metrics.rejections.labels("deadline").inc()
-                raise DeadlineExceeded(
-                    f"deadline passed after {1000 * (time.perf_counter() - job.enqueued):.0f} ms in the queue"
-                ) from None
-            return await job.future  # already being computed (or answered): moments away
-        except asyncio.CancelledError:
-            self._settle(job, ABANDONED)  # the caller went away: do not compute for nobody
-            raise
+                if not job.future.done():
+                    waited_ms = 1000 * (time.perf_counter() - job.enqueued)
+                    job.future.set_exception(
+                        DeadlineExceeded(f"deadline passed after {waited_ms:.0f} ms in the queue"))
 
     def close(self) -> None:
         """Stop accepting; the model thread answers what is queued, then ends (await `drained`)."""

@@ -6,7 +6,6 @@ call `ScoringCore`; so both protocols validate with the same rules and report th
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import json
 import logging
@@ -328,7 +327,7 @@ class ScoringCore:
             self.metrics.rejections.labels("not_ready").inc(len(prepared))
             raise Draining("the server is warming up and not ready yet; retry shortly")
         jobs = self.batcher.submit(prepared, deadline)
-        outcomes = await asyncio.gather(*(self.batcher.result(j) for j in jobs), return_exceptions=True)
+        outcomes = await self.batcher.results(jobs)
         if self.sink is not None:  # never blocks: a bounded queue in front of the sink's thread
             self.sink.submit([o for o in outcomes if not isinstance(o, BaseException)])
         for o in outcomes:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import time
 
@@ -408,6 +409,53 @@ def test_batcher_deadline_in_queue_answers_without_computing():
         return rec.batches
 
     assert _run(main()) == [["s1"]]  # the expired segment never reached the model
+
+
+def test_batcher_results_of_one_request_expire_the_queued_and_wait_for_the_computing():
+    """One request of three segments, batches of one, the model slower than the deadline: the
+    segment being computed at the deadline is answered, the two still queued are answered
+    DeadlineExceeded in order and never computed."""
+
+    async def main():
+        rec = _Recorder(delay_s=0.2)
+        b = Batcher(rec, BatchPolicy(1, 100, 0.0, 10), Metrics())
+        b.start()
+        jobs = b.submit([(_Seg(i), 1) for i in range(3)], time.perf_counter() + 0.1)
+        outcomes = await b.results(jobs)
+        b.close()
+        await b.drained(5)
+        return rec.batches, outcomes
+
+    batches, outcomes = _run(main())
+    assert outcomes[0] == {"id": "s0"} and batches == [["s0"]]
+    assert all(isinstance(o, DeadlineExceeded) and "in the queue" in str(o) for o in outcomes[1:])
+
+
+def test_batcher_results_cancelled_abandon_what_is_not_taken_and_leave_no_unread_error(caplog):
+    """The caller goes away while its first segment computes and after the deadline expired the
+    others: none of those is computed, and no future is left holding an error nobody read
+    (asyncio would log it when the future is collected)."""
+
+    async def main():
+        rec = _Recorder(delay_s=0.3)
+        b = Batcher(rec, BatchPolicy(1, 100, 0.0, 10), Metrics())
+        b.start()
+        jobs = b.submit([(_Seg(i), 1) for i in range(3)], time.perf_counter() + 0.1)
+        waiting = asyncio.ensure_future(b.results(jobs))
+        await asyncio.sleep(0.15)
+        waiting.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await waiting
+        b.close()
+        await b.drained(5)
+        return rec.batches, [j.state for j in jobs]
+
+    with caplog.at_level("ERROR", logger="asyncio"):
+        batches, states = _run(main())
+        gc.collect()
+    assert batches == [["s0"]]
+    assert states[1:] == ["abandoned", "abandoned"]
+    assert not [r for r in caplog.records if "never retrieved" in r.getMessage()]
 
 
 def test_batcher_compute_failure_answers_every_job():
