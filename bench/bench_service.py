@@ -979,8 +979,8 @@ def print_tables(rows: list[dict], half: list[dict], workers: list[dict], args: 
         print()
         c = args.workers_concurrency
         print(f"| protocol | 1 worker (seg/s) | 2 workers (seg/s) | 2 / 1 | cores busy, 1 worker: server + "
-              f"load generator | 2 workers | host steal, 2 workers | most 2 workers can gain on "
-              f"{os.cpu_count()} cores | clients {c} |")
+              f"load generator | 2 workers | host steal, 2 workers | most 2 workers gain on {os.cpu_count()} "
+              f"cores at 1 worker's CPU per segment | clients {c} |")
         print("|---|---|---|---|---|---|---|---|---|")
         by = {(w["protocol"], w["workers"]): w for w in workers}
         for p in dict.fromkeys(w["protocol"] for w in workers):
@@ -1040,9 +1040,11 @@ def print_bars(rows: list[dict], half: list[dict], workers: list[dict], workers_
     ratios = {p: by[(p, 2)]["throughput"] / by[(p, 1)]["throughput"]
               for p in ("http", "grpc") if (p, 1) in by and (p, 2) in by}
     low_p = min(ratios, key=ratios.get) if ratios else None
-    ceiling = (f"   (the one-worker run kept {sum(busy_cores(by[(low_p, 1)])):.2f} of {os.cpu_count()} cores "
-               f"busy: at most {workers_ceiling(by[(low_p, 1)], steal_percent=by[(low_p, 2)]['steal']):.2f}x)"
-               ) if low_p else ""
+    ceiling = ""
+    if low_p:
+        most = workers_ceiling(by[(low_p, 1)], steal_percent=by[(low_p, 2)]["steal"])
+        ceiling = (f"   (the one-worker run kept {sum(busy_cores(by[(low_p, 1)])):.2f} of {os.cpu_count()} "
+                   f"cores busy: at its CPU per segment, two gain at most {most:.2f}x)")
     print(f"  1 -> 2 workers >= {workers_bar}x for this model (lowest protocol): "
           f"{ratios[low_p] if low_p else float('nan'):.2f}x -> "
           f"{verdict(ratios[low_p] >= workers_bar if low_p else None)}{ceiling}")
