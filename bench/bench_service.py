@@ -31,7 +31,7 @@ arrivals alone set), and 1 vs 2 workers (`--workers 2`, batching on), with the c
 kept busy (segments/s x CPU per segment of the server and of the load generator: wrk / h2load
 or this process) and so the most a second worker can add on this machine. Figures are medians of
 --repeats runs; the servers compared (on / off, 1 / 2 workers) run side by side and take turns
-run by run. Closed loops come from wrk (HTTP) and h2load (gRPC) when both are installed
+run by run, each repeat on fresh server processes (`--keep-servers`: the same ones throughout). Closed loops come from wrk (HTTP) and h2load (gRPC) when both are installed
 (`apt-get install wrk nghttp2-client`; `--load-generator`), which barely use CPU, each sending
 one real segment (the median-sized one) on every request, and the references then use that
 segment too; otherwise from this process (asyncio, cycling through the segments), as are the
@@ -748,6 +748,8 @@ def main() -> None:
                     help="more flags for every server started, space-separated (e.g. "
                          "--server-args=--model-process)")
     ap.add_argument("--skip", default="", help="leave out (comma list): batching-off, half-load, workers")
+    ap.add_argument("--keep-servers", action="store_true",
+                    help="one server process per setting for all repeats (default: fresh ones every repeat)")
     ap.add_argument("--map-source", choices=("inline", "map_id"), default="inline",
                     help="segments carry their (prepared) map polylines inline, or name the recording's "
                          "map by map_id (the servers and the references load it with --maps)")
@@ -823,67 +825,101 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
 
     The servers being compared (batching on and off; 1 and 2 workers) run side by side and take
     turns run by run, so that a drift in the machine's speed (it moves by 1.5x within a day here)
-    falls on both alike instead of on whichever was measured later."""
-    servers = {name: Server(model, extra) for name, extra in settings.items()}
+    falls on both alike instead of on whichever was measured later. Repeats are the outer loop
+    (every cell once per repeat), and each repeat starts fresh server processes unless
+    --keep-servers: one process keeps a speed of its own for minutes (two of the same code
+    differed by 1.06 at one client, repeat after repeat), which pairing within a repeat does
+    not cancel and fresh processes average out."""
     measured: dict[tuple[str, str, int], dict] = {}
-    try:
-        for server in servers.values():
-            server.wait_ready()
-        for protocol in protocols:
-            for c in levels:
-                def closed(server, p=protocol, c=c):  # each run with its reference measured right after it
-                    return _with_reference(closed_loop(args, p, server, segments, c), reference,
-                                           args.reference_seconds)
+    cells = [(p, c) for p in protocols for c in levels]
 
-                runs = _take_turns(servers, args.repeats, closed)
-                for name, mine in runs.items():
-                    row = _median(mine)
-                    row.update(protocol=protocol, batching=name, concurrency=c)
-                    measured[(name, protocol, c)] = row
-                    _print_row(row)
-                if "on" in runs and "off" in runs:  # each repeat's two servers ran one after the other
-                    measured[("on", protocol, c)]["paired_on_off"] = [
-                        a["throughput"] / b["throughput"]
-                        for a, b in zip(runs["on"], runs["off"], strict=True)]
-            if "on" in servers and "half-load" not in skip:
-                for h in _half_load(args, servers["on"], protocol, segments, max(levels)):
+    def closed(server, cell):  # each run with its reference measured right after it
+        protocol, c = cell
+        row = closed_loop(args, protocol, server, segments, c)
+        return _with_reference(row, reference, args.reference_seconds)
+
+    runs = _take_turns(lambda: {name: Server(model, extra) for name, extra in settings.items()}, args.repeats,
+                       closed, cells, fresh=not args.keep_servers)
+    for protocol, c in cells:
+        for name in settings:
+            mine = runs[(name, (protocol, c))]
+            row = _median(mine)
+            row.update(protocol=protocol, batching=name, concurrency=c)
+            measured[(name, protocol, c)] = row
+            _print_row(row)
+        if "on" in settings and "off" in settings:  # each repeat's two servers ran one after the other
+            measured[("on", protocol, c)]["paired_on_off"] = [
+                a["throughput"] / b["throughput"]
+                for a, b in zip(runs[("on", (protocol, c))], runs[("off", (protocol, c))], strict=True)]
+    rows += [measured[(name, p, c)] for name in settings for p in protocols for c in levels]
+    if "on" in settings and "half-load" not in skip:
+        server = Server(model, settings["on"])
+        try:
+            server.wait_ready()
+            for protocol in protocols:
+                for h in _half_load(args, server, protocol, segments, max(levels)):
                     half.append(h)
                     print(f"  {protocol} open loop at {h['rate']:.1f} seg/s (half peak, {h['arrivals']}): "
                           f"p50 {h['p50_ms']:.1f} ms, p99 {h['p99_ms']:.1f} ms", flush=True)
-    finally:
-        for server in servers.values():
-            server.stop()
-    rows += [measured[(name, p, c)] for name in servers for p in protocols for c in levels]
-    if "workers" not in skip:
-        pools = {n: Server(model, on, workers=n) for n in (1, 2)}
-        try:
-            for server in pools.values():
-                server.wait_ready()
-            for protocol in protocols:
-                runs_w = _take_turns(pools, args.repeats, lambda server, p=protocol: closed_loop(
-                    args, p, server, segments, args.workers_concurrency))
-                for n, mine in runs_w.items():
-                    w = _median(mine)
-                    w.update(protocol=protocol, workers=n)
-                    workers.append(w)
-                    print(f"  {protocol} workers={n} c={args.workers_concurrency}: "
-                          f"{w['throughput']:.1f} seg/s, p50 {w['p50_ms']:.1f} ms, p99 {w['p99_ms']:.1f} ms",
-                          flush=True)
         finally:
-            for server in pools.values():
-                server.stop()
+            server.stop()
+    if "workers" not in skip:
+        def pool_run(server, protocol):
+            return closed_loop(args, protocol, server, segments, args.workers_concurrency)
+
+        runs_w = _take_turns(lambda: {n: Server(model, on, workers=n) for n in (1, 2)}, args.repeats,
+                             pool_run, protocols, fresh=not args.keep_servers)
+        for protocol in protocols:
+            for n in (1, 2):
+                w = _median(runs_w[(n, protocol)])
+                w.update(protocol=protocol, workers=n)
+                workers.append(w)
+                print(f"  {protocol} workers={n} c={args.workers_concurrency}: "
+                      f"{w['throughput']:.1f} seg/s, p50 {w['p50_ms']:.1f} ms, p99 {w['p99_ms']:.1f} ms",
+                      flush=True)
 
 
-def _take_turns(servers: dict, repeats: int, run) -> dict:
-    """{name: [run(server) for each repeat]}, the servers taking turns within each repeat, in the
-    reverse order every other repeat (as bench_service_ab does), so that going first or second in
-    a pair is no one server's lot (with the order fixed, gRPC's batching on / off at one client,
-    where both take the same path, read 0.88-0.95 run after run)."""
-    runs: dict = {name: [] for name in servers}
-    for rep in range(repeats):
-        for name in list(servers) if rep % 2 == 0 else list(servers)[::-1]:
-            runs[name].append(run(servers[name]))
-    return runs
+def _take_turns(start_servers, repeats: int, run, cells: list, fresh: bool = True) -> dict:
+    """{(server name, cell): [run(server, cell) for each repeat]}. Each repeat measures every cell
+    on every server, the servers taking turns within each cell, in the reverse order every other
+    repeat (as bench_service_ab does), so that going first or second in a pair is no one
+    server's lot (with the order fixed, gRPC's batching on / off at one client, where both take
+    the same path, read 0.88-0.95 run after run). `start_servers()` -> {name: Server}, started
+    for every repeat when `fresh` (else once), all ready before any is loaded, and stopped
+    after it."""
+    out: dict = {}
+    servers: dict = {}
+    try:
+        for rep in range(repeats):
+            if fresh or not servers:
+                stop_all(servers)
+                servers = {}  # (stopped: not stopped again below if the next start fails)
+                servers = start_ready(start_servers)
+            names = list(servers) if rep % 2 == 0 else list(servers)[::-1]
+            for cell in cells:
+                for name in names:
+                    out.setdefault((name, cell), []).append(run(servers[name], cell))
+            print(f"  repeat {rep + 1} of {repeats} done {time.strftime('%H:%M:%S')}", flush=True)
+    finally:
+        stop_all(servers)
+    return out
+
+
+def start_ready(start_servers) -> dict:
+    """start_servers() with every server ready; all stopped if one fails to start."""
+    servers = start_servers()
+    try:
+        for server in servers.values():
+            server.wait_ready()
+    except BaseException:
+        stop_all(servers)
+        raise
+    return servers
+
+
+def stop_all(servers: dict) -> None:
+    for server in servers.values():
+        server.stop()
 
 
 ARRIVALS_POISSON = "Poisson, this process"

@@ -76,16 +76,8 @@ def main() -> None:
         setups[f"this checkout {args.also}"] = (HERE.parent, common + shlex.split(args.also))
 
     def start_all() -> dict[str, bench_service.Server]:
-        started: dict[str, bench_service.Server] = {}
-        try:
-            for name, (tree, extra) in setups.items():
-                started[name] = bench_service.Server(model, extra, repo=tree)
-            for server in started.values():
-                server.wait_ready()
-        except BaseException:
-            _stop(started)
-            raise
-        return started
+        return bench_service.start_ready(lambda: {
+            name: bench_service.Server(model, extra, repo=tree) for name, (tree, extra) in setups.items()})
 
     bench_service.freeze_client_heap()
     clients = [int(c) for c in args.clients.split(",")]
@@ -100,7 +92,7 @@ def main() -> None:
               f"start {time.strftime('%H:%M:%S')}", flush=True)
         for rep in range(args.repeats):
             if args.restart and rep > 0:
-                _stop(servers)
+                bench_service.stop_all(servers)
                 servers = start_all()
             order = list(servers) if rep % 2 == 0 else list(servers)[::-1]
             for protocol in protocols:
@@ -118,17 +110,12 @@ def main() -> None:
                             load.run_open(protocol, servers[name], rate, args.seconds))
             print(f"  repeat {rep + 1} of {args.repeats} done {time.strftime('%H:%M:%S')}", flush=True)
     finally:
-        _stop(servers)
+        bench_service.stop_all(servers)
         if load is not None:
             load.close()
     print_table(runs, list(setups), protocols, clients)
     if args.open_rate > 0:
         print_open_table(runs, list(setups), protocols, args.open_rate)
-
-
-def _stop(servers: dict[str, bench_service.Server]) -> None:
-    for server in servers.values():
-        server.stop()
 
 
 def print_open_table(runs, servers, protocols, rate: float) -> None:
