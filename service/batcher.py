@@ -242,8 +242,9 @@ class Batcher:
         (skipped when their batch is cut).
 
         Why not asyncio.gather over wait_for(shield(future)) per job: that is a task, two more
-        futures and a timer per segment on the event loop (about 30 us against 10 for the one
-        timer per deadline and plain awaits here)."""
+        futures and a timer per segment, and their callbacks, on the event loop; the one timer
+        per deadline and plain awaits here take 0.64-0.67x of its event-loop CPU per request
+        (`bench/bench_batcher_await.py`)."""
         loop = asyncio.get_running_loop()
         now = time.perf_counter()
         by_deadline: dict[float, list[Job]] = {}
