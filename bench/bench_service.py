@@ -31,7 +31,8 @@ arrivals alone set), and 1 vs 2 workers (`--workers 2`, batching on), with the c
 kept busy (segments/s x CPU per segment of the server and of the load generator: wrk / h2load
 or this process) and so the most a second worker can add on this machine. Figures are medians of
 --repeats runs; the servers compared (on / off, 1 / 2 workers) run side by side and take turns
-run by run, each repeat on fresh server processes (`--keep-servers`: the same ones throughout). Closed loops come from wrk (HTTP) and h2load (gRPC) when both are installed
+run by run, each repeat on fresh server processes (`--keep-servers`: the same ones throughout).
+Closed loops come from wrk (HTTP) and h2load (gRPC) when both are installed
 (`apt-get install wrk nghttp2-client`; `--load-generator`), which barely use CPU, each sending
 one real segment (the median-sized one) on every request, and the references then use that
 segment too; otherwise from this process (asyncio, cycling through the segments), as are the
