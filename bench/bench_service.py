@@ -216,12 +216,6 @@ def proc_stat(stat_path: str) -> tuple[str, int, int]:
     return comm, int(fields[11]) + int(fields[12]), int(fields[7])
 
 
-def cpu_ticks(stat_path: str) -> tuple[str, int]:
-    """(comm, utime + stime in clock ticks) of a /proc stat file; ("", 0) once it is gone."""
-    comm, ticks, _faults = proc_stat(stat_path)
-    return comm, ticks
-
-
 def host_ticks(stat_text: str | None = None) -> tuple[int, int]:
     """(steal, all) clock ticks of the machine's CPUs so far, from /proc/stat's `cpu` line; (0, 0)
     where it cannot be read. Steal is time the hypervisor gave this VM's runnable CPUs to someone
@@ -839,7 +833,7 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
         row = closed_loop(args, protocol, server, segments, c)
         return _with_reference(row, reference, args.reference_seconds)
 
-    runs = _take_turns(lambda: {name: Server(model, extra) for name, extra in settings.items()}, args.repeats,
+    runs = take_turns(lambda: {name: Server(model, extra) for name, extra in settings.items()}, args.repeats,
                        closed, cells, fresh=not args.keep_servers)
     for protocol, c in cells:
         for name in settings:
@@ -868,7 +862,7 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
         def pool_run(server, protocol):
             return closed_loop(args, protocol, server, segments, args.workers_concurrency)
 
-        runs_w = _take_turns(lambda: {n: Server(model, on, workers=n) for n in (1, 2)}, args.repeats,
+        runs_w = take_turns(lambda: {n: Server(model, on, workers=n) for n in (1, 2)}, args.repeats,
                              pool_run, protocols, fresh=not args.keep_servers)
         for protocol in protocols:
             for n in (1, 2):
@@ -880,7 +874,7 @@ def run_phases(args, model, segments, reference, settings, on, levels, protocols
                       flush=True)
 
 
-def _take_turns(start_servers, repeats: int, run, cells: list, fresh: bool = True) -> dict:
+def take_turns(start_servers, repeats: int, run, cells: list, fresh: bool = True) -> dict:
     """{(server name, cell): [run(server, cell) for each repeat]}. Each repeat measures every cell
     on every server, the servers taking turns within each cell, in the reverse order every other
     repeat (as bench_service_ab does), so that going first or second in a pair is no one
@@ -893,8 +887,7 @@ def _take_turns(start_servers, repeats: int, run, cells: list, fresh: bool = Tru
     try:
         for rep in range(repeats):
             if fresh or not servers:
-                stop_all(servers)
-                servers = {}  # (stopped: not stopped again below if the next start fails)
+                stop_all(servers)  # (stopping is idempotent: the finally may stop them again)
                 servers = start_ready(start_servers)
             names = list(servers) if rep % 2 == 0 else list(servers)[::-1]
             for cell in cells:

@@ -75,44 +75,33 @@ def main() -> None:
     if args.also:
         setups[f"this checkout {args.also}"] = (HERE.parent, common + shlex.split(args.also))
 
-    def start_all() -> dict[str, bench_service.Server]:
-        return bench_service.start_ready(lambda: {
-            name: bench_service.Server(model, extra, repo=tree) for name, (tree, extra) in setups.items()})
-
     bench_service.freeze_client_heap()
     clients = [int(c) for c in args.clients.split(",")]
     protocols = args.protocols.split(",")
-    runs: dict[tuple[str, int, str], list[dict[str, float]]] = {}
-    servers: dict[str, bench_service.Server] = {}
+    opens = (["Poisson"] + (["fixed rate"] if load is not None else [])) if args.open_rate > 0 else []
+    cells = [(protocol, what) for protocol in protocols for what in [*clients, *opens]]
+
+    def run(server: bench_service.Server, cell: tuple[str, int | str]) -> dict[str, float]:
+        protocol, what = cell
+        if what == "Poisson":
+            return asyncio.run(bench_service.run_open(protocol, server, segments, args.open_rate,
+                                                      args.requests, args.seconds))
+        if what == "fixed rate":
+            return load.run_open(protocol, server, args.open_rate, args.seconds)
+        return bench_service.closed_loop(args, protocol, server, segments, what)
+
+    print(f"model {model.name}, {'wrk / h2load, the median segment' if load else 'Python client'}, "
+          f"{args.repeats} x {args.seconds:g} s per cell"
+          f"{', fresh server processes every repeat' if args.restart else ''}; "
+          f"start {time.strftime('%H:%M:%S')}", flush=True)
     try:
-        servers = start_all()
-        print(f"model {model.name}, {'wrk / h2load, the median segment' if load else 'Python client'}, "
-              f"{args.repeats} x {args.seconds:g} s per cell"
-              f"{', fresh server processes every repeat' if args.restart else ''}; "
-              f"start {time.strftime('%H:%M:%S')}", flush=True)
-        for rep in range(args.repeats):
-            if args.restart and rep > 0:
-                bench_service.stop_all(servers)
-                servers = start_all()
-            order = list(servers) if rep % 2 == 0 else list(servers)[::-1]
-            for protocol in protocols:
-                for c in clients:
-                    for name in order:
-                        r = bench_service.closed_loop(args, protocol, servers[name], segments, c)
-                        runs.setdefault((protocol, c, name), []).append(r)
-                for name in order if args.open_rate > 0 else []:
-                    rate = args.open_rate
-                    runs.setdefault((protocol, "Poisson", name), []).append(asyncio.run(
-                        bench_service.run_open(protocol, servers[name], segments, rate, args.requests,
-                                               args.seconds)))
-                    if load is not None:
-                        runs.setdefault((protocol, "fixed rate", name), []).append(
-                            load.run_open(protocol, servers[name], rate, args.seconds))
-            print(f"  repeat {rep + 1} of {args.repeats} done {time.strftime('%H:%M:%S')}", flush=True)
+        turns = bench_service.take_turns(lambda: {
+            name: bench_service.Server(model, extra, repo=tree) for name, (tree, extra) in setups.items()},
+            args.repeats, run, cells, fresh=args.restart)
     finally:
-        bench_service.stop_all(servers)
         if load is not None:
             load.close()
+    runs = {(protocol, what, name): rs for (name, (protocol, what)), rs in turns.items()}
     print_table(runs, list(setups), protocols, clients)
     if args.open_rate > 0:
         print_open_table(runs, list(setups), protocols, args.open_rate)

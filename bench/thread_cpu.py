@@ -40,7 +40,7 @@ def thread_ticks(pids: list[int]) -> dict[tuple[int, int], tuple[str, int]]:
         except OSError:
             continue
         for tid in tids:
-            comm, ticks = bench_service.cpu_ticks(f"/proc/{pid}/task/{tid}/stat")
+            comm, ticks, _faults = bench_service.proc_stat(f"/proc/{pid}/task/{tid}/stat")
             if comm:
                 out[(pid, int(tid))] = (comm, ticks)
     return out

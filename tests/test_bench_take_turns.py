@@ -1,4 +1,4 @@
-"""The load benchmark's repeat loop (bench/bench_service.py `_take_turns`): every cell on every
+"""The load benchmark's repeat loop (bench/bench_service.py `take_turns`): every cell on every
 server each repeat, the order reversed every other repeat, fresh server processes per repeat
 unless told otherwise, and every server stopped however the loop ends."""
 
@@ -34,7 +34,7 @@ def _fresh_registry():
 
 def test_every_cell_runs_on_every_server_each_repeat_in_alternating_order():
     calls = []
-    out = bench_service._take_turns(lambda: {"on": FakeServer("on"), "off": FakeServer("off")}, 3,
+    out = bench_service.take_turns(lambda: {"on": FakeServer("on"), "off": FakeServer("off")}, 3,
                                     lambda server, cell: calls.append((server.name, cell)) or len(calls),
                                     ["c1", "c8"])
     assert calls == [("on", "c1"), ("off", "c1"), ("on", "c8"), ("off", "c8"),
@@ -44,19 +44,19 @@ def test_every_cell_runs_on_every_server_each_repeat_in_alternating_order():
 
 
 def test_fresh_servers_every_repeat_and_all_stopped_at_the_end():
-    bench_service._take_turns(lambda: {"a": FakeServer("a"), "b": FakeServer("b")}, 3,
+    bench_service.take_turns(lambda: {"a": FakeServer("a"), "b": FakeServer("b")}, 3,
                               lambda server, cell: 0.0, ["x"])
     assert len(FakeServer.started) == 6 and all(s.stopped for s in FakeServer.started)
 
 
 def test_kept_servers_start_once():
-    bench_service._take_turns(lambda: {"a": FakeServer("a")}, 4, lambda server, cell: 0.0, ["x"], fresh=False)
+    bench_service.take_turns(lambda: {"a": FakeServer("a")}, 4, lambda server, cell: 0.0, ["x"], fresh=False)
     assert len(FakeServer.started) == 1 and FakeServer.started[0].stopped
 
 
 def test_a_server_that_does_not_start_stops_the_others_and_the_error_goes_on():
     with pytest.raises(TimeoutError):
-        bench_service._take_turns(lambda: {"a": FakeServer("a"), "b": FakeServer("b", fail_ready=True)}, 2,
+        bench_service.take_turns(lambda: {"a": FakeServer("a"), "b": FakeServer("b", fail_ready=True)}, 2,
                                   lambda server, cell: 0.0, ["x"])
     assert all(s.stopped for s in FakeServer.started)
 
@@ -66,5 +66,5 @@ def test_a_run_that_fails_still_stops_every_server():
         raise RuntimeError("load generator missing")
 
     with pytest.raises(RuntimeError):
-        bench_service._take_turns(lambda: {"a": FakeServer("a"), "b": FakeServer("b")}, 2, boom, ["x"])
+        bench_service.take_turns(lambda: {"a": FakeServer("a"), "b": FakeServer("b")}, 2, boom, ["x"])
     assert FakeServer.started and all(s.stopped for s in FakeServer.started)
