@@ -98,6 +98,18 @@ def pick_model(path: str | None) -> Path:
     return pick_tiny()
 
 
+def workers_in(extra: list[str], workers: int) -> int:
+    """The worker count a server started with `--workers workers *extra` runs: the last
+    `--workers` wins, as in argparse, so `extra` may name it (bench_service_ab's --server-args).
+    A server must wait for every worker's 'ready', or a run measures one still warming up."""
+    for i, arg in enumerate(extra):
+        if arg == "--workers" and i + 1 < len(extra):
+            workers = int(extra[i + 1])
+        elif arg.startswith("--workers="):
+            workers = int(arg.split("=", 1)[1])
+    return workers
+
+
 class Server:
     """`python -m service serve` with JSON logs in a temp file (ports from its 'listening' or, with
     --workers, 'supervisor' line; ready once every worker logged 'ready')."""
@@ -106,7 +118,7 @@ class Server:
         """`repo`: the tree whose `service` runs (bench_service_ab.py starts another one's)."""
         self.log = tempfile.NamedTemporaryFile("w+", suffix=".log", delete=False)  # noqa: SIM115 - lives with the server
         env = dict(os.environ, PYTHONPATH=str(repo))
-        self.workers = workers
+        self.workers = workers_in(extra, workers)
         self.proc = subprocess.Popen(
             [
                 sys.executable,

@@ -68,3 +68,12 @@ def test_a_run_that_fails_still_stops_every_server():
     with pytest.raises(RuntimeError):
         bench_service.take_turns(lambda: {"a": FakeServer("a"), "b": FakeServer("b")}, 2, boom, ["x"])
     assert FakeServer.started and all(s.stopped for s in FakeServer.started)
+
+
+def test_a_server_waits_for_the_workers_its_extra_options_name():
+    # bench_service_ab's --server-args may carry --workers: the server must wait for each of them
+    assert bench_service.workers_in([], 1) == 1
+    assert bench_service.workers_in(["--workers", "2"], 1) == 2
+    assert bench_service.workers_in(["--max-queue-delay-ms", "0", "--workers=3"], 1) == 3
+    assert bench_service.workers_in(["--workers", "2", "--workers", "4"], 1) == 4  # argparse: last wins
+    assert bench_service.workers_in(["--model-process"], 2) == 2
