@@ -132,10 +132,11 @@ class Batcher:
     the model call and the batch's bookkeeping run on the model thread, which takes its next batch
     as soon as the last one ends instead of waiting for the event loop to hand it over (on a
     loaded event loop that hand-over cost milliseconds per batch). A two-stage scorer (one whose
-    call returns a callable: `--model-process`) has its second stage run on a finisher thread
-    when more work is queued, so that batch N is decoded while batch N + 1 computes (at most one
-    second stage waits for it), and on the model thread when nothing is. Queued jobs, job states
-    and the counters are shared under one lock; futures are resolved on the event loop only."""
+    call returns a callable: `--model-process`, `--decode-overlap`) has its second stage run on a
+    finisher thread when more work is queued, so that batch N is decoded while batch N + 1
+    computes (at most one second stage waits for it), and on the model thread when nothing is.
+    Queued jobs, job states and the counters are shared under one lock; futures are resolved on
+    the event loop only."""
 
     def __init__(self, compute: ComputeFn, policy: BatchPolicy, metrics: Metrics) -> None:
         self._compute = compute

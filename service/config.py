@@ -23,7 +23,7 @@ BUNDLED_MODEL_PATH = REPO_ROOT / "model" / "bundled" / "riskscreen-small.onnx"
 """The model `riskscreen serve` serves when no --model is given (the one place for this path)."""
 
 ENV_PREFIX = "RISKSCREEN_"
-IO_BINDING_MODES = ("auto", "on", "off")
+AUTO_ON_OFF = ("auto", "on", "off")  # the values of io_binding and decode_overlap
 
 
 def _knob(default: Any, help: str, **kw: Any) -> Any:
@@ -60,6 +60,11 @@ class ServiceConfig:
         False, "build features and run onnxruntime in a child process of each worker, off the event "
         "loop's GIL, decoding in the worker meanwhile (in the child too while the worker's decoding "
         "is behind): one worker then uses two cores (on a machine with one core per worker, leave it off)"
+    )
+    decode_overlap: str = _knob(
+        "auto", "decode a batch on a second thread while the next batch computes: auto (on when a "
+        "worker has at least two cores: cores / workers >= 2), on, off (the model thread decodes each "
+        "batch before computing the next); --model-process always overlaps",
     )
     whole_batches: bool = _knob(
         False, "with --model-process, take all that is queued in one batch (within the limits) even "
@@ -159,9 +164,10 @@ class ServiceConfig:
                 raise ConfigError(f"{name} must hold positive sizes, got {getattr(self, name)}")
         if not self.providers:
             raise ConfigError("providers must name at least one onnxruntime execution provider")
-        if self.io_binding not in IO_BINDING_MODES:
-            raise ConfigError(f"io_binding must be one of {', '.join(IO_BINDING_MODES)}, "
-                              f"got {self.io_binding!r}")
+        for name in ("io_binding", "decode_overlap"):
+            if getattr(self, name) not in AUTO_ON_OFF:
+                choices = ", ".join(AUTO_ON_OFF)
+                raise ConfigError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         if bool(self.tls_cert) != bool(self.tls_key):
             raise ConfigError("tls_cert and tls_key must be given together")
         if self.tls_client_ca and not self.tls_cert:
@@ -260,6 +266,17 @@ def settings_table() -> str:
         flag = "--" + name.replace("_", "-")
         rows.append(f"| `{flag}` | `{env_var(name)}` | `{_default_text(name)}` | {knob_help(name)} |")
     return "\n".join(rows)
+
+
+def decode_overlap_on(setting: str, workers: int, cores: int | None = None) -> bool:
+    """Whether a worker decodes on a second thread (--decode-overlap). auto: when it has two cores
+    or more. Decoding is Python (GIL-bound) and onnxruntime is not, so the next batch's network
+    runs while this one is decoded, on the core the event loop leaves; a worker with one core has
+    no such core and pays the thread hops (docs/SERVICE.md, "Fifteenth pass")."""
+    if setting != "auto":
+        return setting == "on"
+    cores = cores or os.cpu_count() or 1
+    return cores // max(1, workers) >= 2
 
 
 def default_intra_op_threads(workers: int, cores: int | None = None) -> int:

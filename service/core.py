@@ -28,7 +28,7 @@ from model.features import (
     validate_segment,
 )
 from service.batcher import Batcher, BatchPolicy
-from service.config import ServiceConfig
+from service.config import ServiceConfig, decode_overlap_on
 from service.errors import ComputeFailed, DeadlineExceeded, Draining, QueueFull, ServiceError
 from service.metrics import Metrics
 from service.runtime import ModelRuntime
@@ -141,8 +141,10 @@ class ScoringCore:
         scorer: Callable[[Sequence[Segment], int], Any] | None = None,
     ) -> None:
         """`scorer(segments, top_k)`: what the model thread calls per batch, returning the results
-        or a second stage (service.batcher); default `runtime.score`, with `--model-process`
-        service.model_process.ModelProcess.scorer's."""
+        or a second stage (service.batcher); with `--model-process`
+        service.model_process.ModelProcess.scorer's. Without one, `runtime.score_in_stages` when
+        cfg.decode_overlap resolves on (service.config.decode_overlap_on), else
+        `runtime.score` (looked up per batch: a test may replace it)."""
         self.cfg = cfg
         self.runtime = runtime
         self.metrics = metrics
@@ -163,8 +165,9 @@ class ScoringCore:
         self.validator = FastValidator(self.limits, self.maps, fc.map_radius_m)
         self.top_k = cfg.top_k
         self.scorer = scorer
-        self.batcher = Batcher(  # the scorer looked up per batch (a test may replace runtime.score)
-            lambda segs: (self.scorer or self.runtime.score)(segs, self.top_k),
+        self.decode_overlap = scorer is None and decode_overlap_on(cfg.decode_overlap, cfg.workers)
+        self.batcher = Batcher(
+            self._score_batch,
             BatchPolicy(
                 cfg.max_batch_segments,
                 cfg.max_batch_agents,
@@ -181,6 +184,14 @@ class ScoringCore:
         self.ready = False
         self.draining = False
         self.sink: Any = None  # service.sink.ResultSink with --sink: gets every scored result
+
+    def _score_batch(self, segments: Sequence[Segment]) -> Any:
+        """(model thread) One batch: its results, or its second stage (service.batcher)."""
+        if self.scorer is not None:
+            return self.scorer(segments, self.top_k)
+        if self.decode_overlap:
+            return self.runtime.score_in_stages(segments, self.top_k)
+        return self.runtime.score(segments, self.top_k)
 
     # -- validation --------------------------------------------------------------------------
 

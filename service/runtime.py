@@ -8,10 +8,11 @@ Everything here is synchronous and runs in the batcher's worker thread.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -242,6 +243,13 @@ class ModelRuntime:
     def score(self, segments: Sequence[Segment], top_k: int) -> list[dict[str, Any]]:
         """Segments (already validated) -> decode_outputs results, padded to the bucket shapes."""
         return self.decode(*self.forward(segments), top_k)
+
+    def score_in_stages(self, segments: Sequence[Segment], top_k: int) -> Callable[[], list[dict[str, Any]]]:
+        """`score` in two stages for the batcher (--decode-overlap): features and onnxruntime now,
+        and back the decoding, which the batcher runs on its finisher thread while the next batch
+        computes (or here, at once, when nothing waits). Same results as `score`."""
+        frames, outputs = self.forward(segments)
+        return functools.partial(self.decode, frames, outputs, top_k)
 
     def forward(self, segments: Sequence[Segment]) -> tuple[list[Any], dict[str, np.ndarray]]:
         """Features and onnxruntime: the batch's SceneFrames and its outputs (rows of the real

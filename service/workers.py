@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from service.config import ServiceConfig, default_intra_op_threads
+from service.config import ServiceConfig, decode_overlap_on, default_intra_op_threads
 from service.logs import configure_logging, log_event
 from service.sockets import bound_socket
 
@@ -83,16 +83,27 @@ def config_from_env(text: str) -> ServiceConfig:
     return ServiceConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
+def worker_config(cfg: ServiceConfig, http_port: int, grpc_port: int) -> ServiceConfig:
+    """What each of cfg.workers processes runs: one worker on the shared ports, with the settings
+    that depend on its share of the cores resolved here (a worker sees workers=1)."""
+    n = cfg.workers
+    return dataclasses.replace(
+        cfg,
+        http_port=http_port,
+        grpc_port=grpc_port,
+        workers=1,
+        intra_op_threads=cfg.intra_op_threads or default_intra_op_threads(n),
+        decode_overlap="on" if decode_overlap_on(cfg.decode_overlap, n) else "off",
+    )
+
+
 def supervise(cfg: ServiceConfig) -> int:
     """Run cfg.workers worker processes until SIGTERM/SIGINT or one of them exits; the exit code."""
     n = cfg.workers
     reserved = [reserve_port(cfg.host, cfg.http_port), reserve_port(cfg.host, cfg.grpc_port)]
     http_port, grpc_port = (s.getsockname()[1] for s in reserved)
     metrics_dir = tempfile.mkdtemp(prefix="riskscreen-metrics-")
-    threads = cfg.intra_op_threads or default_intra_op_threads(n)  # split the cores
-    worker_cfg = dataclasses.replace(
-        cfg, http_port=http_port, grpc_port=grpc_port, workers=1, intra_op_threads=threads
-    )
+    worker_cfg = worker_config(cfg, http_port, grpc_port)
     env = dict(os.environ)
     env[MULTIPROC_ENV] = metrics_dir
     env[CONFIG_ENV] = config_to_env(worker_cfg)

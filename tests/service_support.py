@@ -353,3 +353,26 @@ class OpenStream:
         except ScoringError as exc:
             return got, exc.code
         return got, "OK"
+
+
+def assert_same_results(got: list, want: list) -> None:
+    """Equal bit for bit: every number, array and string of decode_outputs' results."""
+    assert len(got) == len(want)
+
+    def same(x, y, where):
+        if isinstance(y, dict):
+            assert isinstance(x, dict) and x.keys() == y.keys(), where
+            for k in y:
+                same(x[k], y[k], f"{where}.{k}")
+        elif isinstance(y, list | tuple):
+            assert len(x) == len(y), where
+            for i, (u, v) in enumerate(zip(x, y, strict=True)):
+                same(u, v, f"{where}[{i}]")
+        elif isinstance(y, np.ndarray):
+            assert x.dtype == y.dtype, where
+            np.testing.assert_array_equal(x, y, err_msg=where)
+        else:
+            assert type(x) is type(y) and (x == y or (x != x and y != y)), where
+
+    for i, (g, w) in enumerate(zip(got, want, strict=True)):
+        same(g, w, f"result[{i}]")

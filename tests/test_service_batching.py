@@ -436,3 +436,39 @@ def test_split_for_overlap_leaves_half_for_the_next_batch_while_nothing_is_decod
     assert [len(x) for x in _split_batches(True, 8)] == [8]
     assert [len(x) for x in _split_batches(False, 32)] == [32]  # the option off: all of it
     assert [i for x in _split_batches(True, 32) for i in x] == [f"s{i}" for i in range(32)]
+
+
+def test_decode_overlap_decodes_on_the_finisher_with_the_same_results(core):
+    """--decode-overlap: a batch's decoding runs on the batcher's finisher thread while the next
+    batch computes; the results are those of the one-stage call, bit for bit."""
+    import dataclasses
+
+    from service_support import assert_same_results
+
+    prepared = [core.prepare(make_segment(f"o{i}", n_agents=3 + i % 4, seed=i)) for i in range(12)]
+    segs = [seg for seg, _ in prepared]
+    staged = core.runtime.score_in_stages(segs[:4], core.top_k)
+    assert callable(staged)
+    assert_same_results(staged(), core.runtime.score(segs[:4], core.top_k))
+
+    def serve(overlap: str):
+        cfg = dataclasses.replace(core.cfg, decode_overlap=overlap, max_batch_segments=2)
+        other = ScoringCore(cfg, core.runtime, Metrics())
+
+        async def main():
+            other.batcher.start()
+            other.ready = True
+            scored = await other.score(prepared, time.perf_counter() + 30)
+            other.batcher.close()
+            await other.batcher.drained(5)
+            return [s.result for s in scored]
+
+        return other, asyncio.run(main())
+
+    on, with_overlap = serve("on")
+    off, without = serve("off")
+    assert on.decode_overlap and not off.decode_overlap
+    assert on.batcher._finisher is not None  # batches were queued behind each one: it decoded them
+    assert off.batcher._finisher is None
+    assert on.batcher.batches_run == off.batcher.batches_run == 6  # batches of 2 either way
+    assert_same_results(with_overlap, without)

@@ -377,7 +377,7 @@ def test_drain_refuses_new_work_answers_owed_stream_results_then_ends_streams_un
     import threading
 
     release, entered = threading.Event(), threading.Event()
-    handle = server_handle(model_path, **FAST).start()
+    handle = server_handle(model_path, **FAST, decode_overlap="off").start()  # runtime.score held
     try:
         real_score = handle.core.runtime.score
 
@@ -416,7 +416,8 @@ def test_drain_refuses_new_work_answers_owed_stream_results_then_ends_streams_un
 
 
 def test_overload_refuses_at_once_instead_of_accepting_work_that_would_expire(model_path):
-    handle = server_handle(model_path, **FAST, max_queue_delay_ms=1.0).start()
+    # one-stage calls: the test replaces runtime.score
+    handle = server_handle(model_path, **FAST, max_queue_delay_ms=1.0, decode_overlap="off").start()
     try:
         real_score = handle.core.runtime.score
 

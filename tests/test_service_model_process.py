@@ -15,7 +15,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from service_support import build_test_model, child_pids, make_segment, server_handle
+from service_support import assert_same_results, build_test_model, child_pids, make_segment, server_handle
 
 from model.features import (
     AGENT_TYPES,
@@ -82,29 +82,6 @@ def assert_same_segment(a: Segment, b: Segment) -> None:
     for p, q in zip(a.polylines, b.polylines, strict=True):
         assert p.points.dtype == q.points.dtype
         np.testing.assert_array_equal(p.points, q.points)
-
-
-def assert_same_results(got: list, want: list) -> None:
-    """Equal bit for bit: every number, array and string of decode_outputs' results."""
-    assert len(got) == len(want)
-
-    def same(x, y, where):
-        if isinstance(y, dict):
-            assert isinstance(x, dict) and x.keys() == y.keys(), where
-            for k in y:
-                same(x[k], y[k], f"{where}.{k}")
-        elif isinstance(y, list | tuple):
-            assert len(x) == len(y), where
-            for i, (u, v) in enumerate(zip(x, y, strict=True)):
-                same(u, v, f"{where}[{i}]")
-        elif isinstance(y, np.ndarray):
-            assert x.dtype == y.dtype, where
-            np.testing.assert_array_equal(x, y, err_msg=where)
-        else:
-            assert type(x) is type(y) and (x == y or (x != x and y != y)), where
-
-    for i, (g, w) in enumerate(zip(got, want, strict=True)):
-        same(g, w, f"result[{i}]")
 
 
 # --- the codec ----------------------------------------------------------------------------------

@@ -63,6 +63,7 @@ def test_every_knob_has_an_env_var():
         ({"RISKSCREEN_GRPC_PORT": "70000"}, "grpc_port"),
         ({"RISKSCREEN_WARMUP": "maybe"}, "warmup"),
         ({"RISKSCREEN_IO_BINDING": "sometimes"}, "io_binding"),
+        ({"RISKSCREEN_DECODE_OVERLAP": "yes"}, "decode_overlap"),
     ],
 )
 def test_bad_config_values_name_the_knob(env, needle):
@@ -712,3 +713,25 @@ def test_default_onnxruntime_threads_leave_a_core_to_the_event_loop():
     assert default_intra_op_threads(2, cores=2) == 1
     assert default_intra_op_threads(4, cores=16) == 4
     assert default_intra_op_threads(3, cores=2) == 1
+
+
+def test_decode_overlap_is_on_by_default_only_where_a_worker_has_a_second_core():
+    from service.config import decode_overlap_on
+
+    assert decode_overlap_on("auto", 1, cores=2) and decode_overlap_on("auto", 4, cores=16)
+    assert not decode_overlap_on("auto", 2, cores=2)  # one core each: nothing to overlap on
+    assert not decode_overlap_on("auto", 1, cores=1) and not decode_overlap_on("auto", 3, cores=4)
+    assert decode_overlap_on("on", 2, cores=2) and not decode_overlap_on("off", 1, cores=16)
+
+
+def test_workers_get_their_share_of_the_cores_resolved_by_the_supervisor():
+    from service.config import ServiceConfig, decode_overlap_on, default_intra_op_threads
+    from service.workers import worker_config
+
+    for workers in (1, 2, 3):
+        cfg = worker_config(ServiceConfig(workers=workers), 8100, 50100)
+        assert (cfg.workers, cfg.http_port, cfg.grpc_port) == (1, 8100, 50100)
+        assert cfg.intra_op_threads == default_intra_op_threads(workers)
+        assert cfg.decode_overlap == ("on" if decode_overlap_on("auto", workers) else "off")
+    pinned = worker_config(ServiceConfig(workers=2, decode_overlap="on", intra_op_threads=3), 1, 2)
+    assert (pinned.decode_overlap, pinned.intra_op_threads) == ("on", 3)
