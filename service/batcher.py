@@ -75,7 +75,8 @@ class BatchPolicy:
     # a two-stage scorer: while no batch is in its second stage, leave about half of the queue for
     # the next batch, whose first stage then overlaps this one's second
     split_for_overlap: bool = False
-    # one stage: a queue that formed entirely while the model was idle is taken about half at a time
+    # without split_for_overlap (one stage, or --decode-overlap's in-process stages): a queue that
+    # formed entirely while the model was idle is taken about half at a time
     split_idle_backlog: bool = True
 
     def bucket(self, agents: int) -> int:
@@ -95,18 +96,21 @@ SPLIT_MIN_SEGMENTS = 8
 GAP_SMOOTHING = 0.2  # weight of the newest gap in the estimate of the time between requests
 
 
-ComputeFn = Callable[[Sequence[Segment]], list[dict[str, Any]]]
+# a batch's results, or its second stage (a callable returning them): see Batcher
+ComputeFn = Callable[[Sequence[Segment]], Sequence[Any] | Callable[[], Sequence[Any]]]
 
 
 @dataclasses.dataclass
 class WaitEstimate:
     """Measured throughput (EWMAs over model calls) -> the time until `queued` more segments are
     answered. Deliberately pessimistic, the larger of: queued / segments-per-second, and
-    (1 + calls needed) x seconds-per-call, plus one batching delay; used for admission."""
+    (1 + calls needed) x seconds-per-call, plus one batching delay, plus (two-stage scorers) the
+    second stage that ends a batch after the model thread has moved on; used for admission."""
 
     alpha: float = 0.25
     segments_per_s: float | None = None
     seconds_per_call: float | None = None
+    finish_s: float = 0.0  # second stages run on the finisher (0 until one is)
 
     def observe(self, segments: int, seconds: float) -> None:
         seconds = max(seconds, 1e-6)
@@ -118,11 +122,17 @@ class WaitEstimate:
         self.segments_per_s = a * rate + (1 - a) * self.segments_per_s
         self.seconds_per_call = a * seconds + (1 - a) * self.seconds_per_call
 
+    def observe_finish(self, seconds: float) -> None:
+        """A second stage the finisher ran (the model thread's pace, `observe`, excludes it)."""
+        self.finish_s = seconds if self.finish_s == 0.0 else (
+            self.alpha * seconds + (1 - self.alpha) * self.finish_s
+        )
+
     def wait_s(self, queued: int, max_batch: int, delay_s: float) -> float | None:
         if self.segments_per_s is None or self.seconds_per_call is None:
             return None  # nothing measured yet: admit
         calls = 1 + -(-queued // max_batch)  # the call in progress, then full batches
-        return max(queued / self.segments_per_s, calls * self.seconds_per_call) + delay_s
+        return max(queued / self.segments_per_s, calls * self.seconds_per_call) + delay_s + self.finish_s
 
 
 class Batcher:
@@ -374,9 +384,11 @@ class Batcher:
         """(lock held) Whether a batch of everything queued would leave the other side idle, so
         that half of it should go now and the rest overlap it. Two stages (split_for_overlap):
         nothing is being decoded, so the model process would wait while this batch is decoded and
-        answered. One stage (split_idle_backlog): everything queued arrived after the last batch
-        ended (group[0] is the oldest job of all groups), so its clients all waited on that
-        batch, and the event loop would wait while the model computes them all."""
+        answered. Otherwise (split_idle_backlog: one stage, or --decode-overlap, where taking
+        all of it put every client in one batch and the stages in turn): everything queued
+        arrived after the last batch ended (group[0] is the oldest job of all groups), so its
+        clients all waited on that batch, and the event loop would wait while the model computes
+        them all."""
         p = self.policy
         if p.split_for_overlap:
             return not self._computing
@@ -455,7 +467,11 @@ class Batcher:
             log.exception("model call failed for a batch of %d segments", len(live))
         if callable(stage) and self._depth > 0:  # a two-stage scorer with work waiting: the
             self._hand_over(live, stage, time.perf_counter() - t0)  # finisher decodes while the
-            return  # next batch computes
+            with self._lock:  # next batch computes. Admission's estimate gets the model thread's
+                # time for this batch (its first stage and any wait for the finisher): batches
+                # follow each other at that pace, not at both stages' sum
+                self.wait_estimate.observe(len(live), time.perf_counter() - t0)
+            return
         results, error = self._outcome(live, stage)  # a second stage with nothing to overlap: here
         self._complete(live, results, error, time.perf_counter() - t0)
 
@@ -491,17 +507,20 @@ class Batcher:
             live, finish, first_s = item
             t1 = time.perf_counter()
             results, error = self._outcome(live, finish)
+            second_s = time.perf_counter() - t1
             try:  # the batch's time: both stages, not its wait between them
-                self._complete(live, results, error, first_s + time.perf_counter() - t1)
+                self._complete(live, results, error, first_s + second_s, finish_s=second_s)
             except Exception:  # noqa: BLE001 - this thread must live on, or the model thread blocks
                 log.exception("answering a batch of %d segments failed", len(live))
 
     def _complete(self, live: list[Job], results: Sequence[Any], error: Exception | None,
-                  compute_s: float) -> None:
+                  compute_s: float, finish_s: float | None = None) -> None:
+        """`finish_s`: a handed-over second stage's time (the wait estimate has the model thread's
+        time for the batch already)."""
         with self._lock:
             self._end_compute(live)
             try:
-                self._record_batch(live, compute_s)
+                self._record_batch(live, compute_s, finish_s)
             except Exception:  # noqa: BLE001 - the answers below must still be posted
                 log.exception("recording a batch of %d segments failed", len(live))
         self._post(self._answer, live, results, error, compute_s)
@@ -532,11 +551,14 @@ class Batcher:
         done = {id(job) for job in live}
         self._computing = [job for job in self._computing if id(job) not in done]
 
-    def _record_batch(self, live: list[Job], compute_s: float) -> None:
+    def _record_batch(self, live: list[Job], compute_s: float, finish_s: float | None = None) -> None:
         """(lock held) Counters, the wait estimate and the batch metrics (real and padded agent rows)."""
         self.batches_run += 1
         self.segments_computed += len(live)
-        self.wait_estimate.observe(len(live), compute_s)
+        if finish_s is None:
+            self.wait_estimate.observe(len(live), compute_s)
+        else:
+            self.wait_estimate.observe_finish(finish_s)
         self.metrics.compute_seconds.observe(compute_s)
         self.metrics.batch_segments.observe(len(live))
         real = sum(j.agents for j in live)

@@ -64,7 +64,7 @@ class ServiceConfig:
     decode_overlap: str = _knob(
         "auto", "decode a batch on a second thread while the next batch computes: auto (on when a "
         "worker has at least two cores: cores / workers >= 2), on, off (the model thread decodes each "
-        "batch before computing the next); --model-process always overlaps",
+        "batch before computing the next); --model-process has its own two stages",
     )
     whole_batches: bool = _knob(
         False, "with --model-process, take all that is queued in one batch (within the limits) even "
@@ -268,6 +268,15 @@ def settings_table() -> str:
     return "\n".join(rows)
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity: a container's cpuset, `taskset`), which
+    os.cpu_count() ignores; the per-worker defaults below split these."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # no sched_getaffinity (macOS)
+        return os.cpu_count() or 1
+
+
 def decode_overlap_on(setting: str, workers: int, cores: int | None = None) -> bool:
     """Whether a worker decodes on a second thread (--decode-overlap). auto: when it has two cores
     or more. Decoding is Python (GIL-bound) and onnxruntime is not, so the next batch's network
@@ -275,7 +284,7 @@ def decode_overlap_on(setting: str, workers: int, cores: int | None = None) -> b
     no such core and pays the thread hops (docs/SERVICE.md, "Fifteenth pass")."""
     if setting != "auto":
         return setting == "on"
-    cores = cores or os.cpu_count() or 1
+    cores = cores or usable_cores()
     return cores // max(1, workers) >= 2
 
 
@@ -284,5 +293,5 @@ def default_intra_op_threads(workers: int, cores: int | None = None) -> int:
     event loop (on 2 cores one thread: the second one mostly waited for the event loop's core, and
     every parallel operator waited for it; docs/SERVICE.md, "Session options"); N workers split
     the cores."""
-    cores = cores or os.cpu_count() or 1
+    cores = cores or usable_cores()
     return max(1, cores - 1) if workers <= 1 else max(1, cores // workers)

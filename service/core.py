@@ -391,5 +391,6 @@ class ScoringCore:
             "max_queue_delay_ms": self.cfg.max_queue_delay_ms,
             "max_queue_segments": self.cfg.max_queue_segments,
             "default_deadline_ms": self.cfg.default_deadline_ms,
+            "decode_overlap": self.decode_overlap,  # resolved: whether this worker overlaps decoding
         }
         return info

@@ -2,7 +2,8 @@
 
 Batches are padded to a few fixed sizes (batch, agents, polylines) so onnxruntime sees a small
 set of shapes, all of which are run once at start (`warm_up`) before the server reports ready.
-Everything here is synchronous and runs in the batcher's worker thread.
+Everything here is synchronous and runs on the batcher's model thread, `decode` also on its
+finisher thread (`score_in_stages`, --decode-overlap).
 """
 
 from __future__ import annotations

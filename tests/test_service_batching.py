@@ -348,6 +348,35 @@ def test_a_batchs_second_stage_overlaps_the_next_batchs_first():
     assert first_stages == [["s0"], ["s1"]]
 
 
+def test_admission_estimates_overlapped_batches_at_the_model_threads_pace():
+    """While second stages overlap the next first stages, batches follow each other at the first
+    stage's pace: the wait estimate takes that, not both stages' sum (which would refuse work
+    the server can do in time)."""
+    stage_s = 0.04
+    first = lambda segs: time.sleep(stage_s)  # noqa: E731
+    second = lambda segs: (time.sleep(stage_s), [{"id": s.id} for s in segs])[1]  # noqa: E731
+
+    async def main():
+        b = Batcher(_two_stage(first, second), BatchPolicy(1, 1024, 0.0, 100), Metrics())
+        b.start()
+        jobs = b.submit([(_Seg(i), 1) for i in range(10)], time.perf_counter() + 30)
+        await asyncio.gather(*(b.result(j) for j in jobs))
+        b.close()
+        assert await b.drained(5)
+        return b
+
+    b = asyncio.run(main())
+    # nine batches handed over (~1 stage each), the last decoded on the model thread (~2 stages):
+    # the EWMA sits near one stage; both stages' sum would put it at 2 x stage_s or more
+    assert stage_s * 0.9 < b.wait_estimate.seconds_per_call < stage_s * 1.6
+    assert b.wait_estimate.segments_per_s > 0.6 / stage_s
+    # and a batch is answered one second stage after the model thread moves on: added to the wait
+    assert stage_s * 0.9 < b.wait_estimate.finish_s < stage_s * 1.6
+    assert b.wait_estimate.wait_s(0, 1, 0.0) == pytest.approx(
+        b.wait_estimate.seconds_per_call + b.wait_estimate.finish_s
+    )
+
+
 def test_a_failing_second_stage_fails_its_batch_only_and_the_drain_waits_for_the_last():
     from service.errors import ComputeFailed
 
@@ -447,9 +476,11 @@ def test_decode_overlap_decodes_on_the_finisher_with_the_same_results(core):
 
     prepared = [core.prepare(make_segment(f"o{i}", n_agents=3 + i % 4, seed=i)) for i in range(12)]
     segs = [seg for seg, _ in prepared]
-    staged = core.runtime.score_in_stages(segs[:4], core.top_k)
-    assert callable(staged)
-    assert_same_results(staged(), core.runtime.score(segs[:4], core.top_k))
+    first = core.runtime.score_in_stages(segs[:4], core.top_k)
+    second = core.runtime.score_in_stages(segs[4:8], core.top_k)  # computed before the first decodes
+    assert callable(first) and callable(second)
+    assert_same_results(first(), core.runtime.score(segs[:4], core.top_k))
+    assert_same_results(second(), core.runtime.score(segs[4:8], core.top_k))
 
     def serve(overlap: str):
         cfg = dataclasses.replace(core.cfg, decode_overlap=overlap, max_batch_segments=2)
@@ -472,3 +503,40 @@ def test_decode_overlap_decodes_on_the_finisher_with_the_same_results(core):
     assert off.batcher._finisher is None
     assert on.batcher.batches_run == off.batcher.batches_run == 6  # batches of 2 either way
     assert_same_results(with_overlap, without)
+
+
+def test_a_failing_decode_under_overlap_fails_its_batch_only(core, monkeypatch):
+    """--decode-overlap with the real runtime: a batch whose decoding raises on the finisher is
+    answered ComputeFailed; the batches around it are answered with their results."""
+    import dataclasses
+
+    from service.errors import ComputeFailed
+
+    prepared = [core.prepare(make_segment(f"f{i}", n_agents=3, seed=i)) for i in range(8)]
+    real_decode = core.runtime.decode
+
+    def decode(frames, outputs, top_k):
+        if any(f.segment_id == "f2" for f in frames):
+            raise RuntimeError("decoding failed")
+        return real_decode(frames, outputs, top_k)
+
+    monkeypatch.setattr(core.runtime, "decode", decode)
+    cfg = dataclasses.replace(core.cfg, decode_overlap="on", max_batch_segments=2)
+    other = ScoringCore(cfg, core.runtime, Metrics())
+
+    async def main():
+        other.batcher.start()
+        other.ready = True
+        deadline = time.perf_counter() + 30
+        out = await asyncio.gather(*(other.score_one(p, deadline) for p in prepared), return_exceptions=True)
+        other.batcher.close()
+        assert await other.batcher.drained(5)
+        return out
+
+    out = asyncio.run(main())
+    assert other.batcher._finisher is not None
+    failed = {p[0].id for p, o in zip(prepared, out, strict=True) if isinstance(o, ComputeFailed)}
+    assert "f2" in failed and len(failed) <= 2  # f2's batch of at most two
+    for p, o in zip(prepared, out, strict=True):
+        if p[0].id not in failed:
+            assert o.result["id"] == p[0].id

@@ -415,9 +415,9 @@ def test_drain_refuses_new_work_answers_owed_stream_results_then_ends_streams_un
 # --- item 4: admission by estimated wait ------------------------------------------------------------
 
 
-def test_overload_refuses_at_once_instead_of_accepting_work_that_would_expire(model_path):
-    # one-stage calls: the test replaces runtime.score
-    handle = server_handle(model_path, **FAST, max_queue_delay_ms=1.0, decode_overlap="off").start()
+@pytest.mark.parametrize("overlap", ["off", "on"])
+def test_overload_refuses_at_once_instead_of_accepting_work_that_would_expire(model_path, overlap):
+    handle = server_handle(model_path, **FAST, max_queue_delay_ms=1.0, decode_overlap=overlap).start()
     try:
         real_score = handle.core.runtime.score
 
@@ -425,7 +425,14 @@ def test_overload_refuses_at_once_instead_of_accepting_work_that_would_expire(mo
             time.sleep(0.2)  # the burst's segments are alike: one is computed, so a call's time is its sleep
             return real_score(segments[:1], top_k) * len(segments)
 
-        handle.core.runtime.score = slow_score
+        def slow_stages(segments, top_k):  # --decode-overlap: 0.1 s in each of the two stages
+            time.sleep(0.1)
+            return lambda: (time.sleep(0.1), real_score(segments[:1], top_k) * len(segments))[1]
+
+        if overlap == "on":
+            handle.core.runtime.score_in_stages = slow_stages
+        else:
+            handle.core.runtime.score = slow_score
         with HttpClient(handle.http_url) as c:
             for i in range(2):  # measurements for the estimate
                 c.score(make_segment(f"warm-{i}"))

@@ -715,6 +715,14 @@ def test_default_onnxruntime_threads_leave_a_core_to_the_event_loop():
     assert default_intra_op_threads(3, cores=2) == 1
 
 
+def test_usable_cores_are_the_affinity_mask():
+    import os
+
+    from service.config import usable_cores
+
+    assert usable_cores() == len(os.sched_getaffinity(0))
+
+
 def test_decode_overlap_is_on_by_default_only_where_a_worker_has_a_second_core():
     from service.config import decode_overlap_on
 
@@ -724,14 +732,19 @@ def test_decode_overlap_is_on_by_default_only_where_a_worker_has_a_second_core()
     assert decode_overlap_on("on", 2, cores=2) and not decode_overlap_on("off", 1, cores=16)
 
 
-def test_workers_get_their_share_of_the_cores_resolved_by_the_supervisor():
-    from service.config import ServiceConfig, decode_overlap_on, default_intra_op_threads
+def test_workers_get_their_share_of_the_cores_resolved_by_the_supervisor(monkeypatch):
+    import service.config
+    from service.config import ServiceConfig
     from service.workers import worker_config
 
-    for workers in (1, 2, 3):
+    # (cores, workers) -> (onnxruntime threads, decode overlap) of each worker
+    expected = {
+        (2, 1): (1, "on"), (2, 2): (1, "off"), (16, 4): (4, "on"), (16, 16): (1, "off"), (4, 3): (1, "off")
+    }
+    for (cores, workers), want in expected.items():
+        monkeypatch.setattr(service.config, "usable_cores", lambda cores=cores: cores)
         cfg = worker_config(ServiceConfig(workers=workers), 8100, 50100)
         assert (cfg.workers, cfg.http_port, cfg.grpc_port) == (1, 8100, 50100)
-        assert cfg.intra_op_threads == default_intra_op_threads(workers)
-        assert cfg.decode_overlap == ("on" if decode_overlap_on("auto", workers) else "off")
+        assert (cfg.intra_op_threads, cfg.decode_overlap) == want, (cores, workers)
     pinned = worker_config(ServiceConfig(workers=2, decode_overlap="on", intra_op_threads=3), 1, 2)
     assert (pinned.decode_overlap, pinned.intra_op_threads) == ("on", 3)
