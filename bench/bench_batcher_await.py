@@ -43,10 +43,6 @@ async def _gather_wait_for(batcher: Batcher, jobs) -> list:
     return await asyncio.gather(*(one(j) for j in jobs), return_exceptions=True)
 
 
-async def _results(batcher: Batcher, jobs) -> list:
-    return await batcher.results(jobs)
-
-
 async def _measure(wait, requests: int, segments: int) -> float:
     batcher = Batcher(_answer, BatchPolicy(64, 10_000, 0.0, 10_000), Metrics())
     batcher.start()
@@ -68,7 +64,7 @@ def main() -> None:
     ap.add_argument("--segments", type=int, default=1, help="segments per request")
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
-    forms = {"gather + wait_for(shield) (replaced)": _gather_wait_for, "Batcher.results": _results}
+    forms = {"gather + wait_for(shield) (replaced)": _gather_wait_for, "Batcher.results": Batcher.results}
     spent: dict[str, list[float]] = {name: [] for name in forms}
     for rep in range(args.repeats):
         for name in list(forms) if rep % 2 == 0 else list(forms)[::-1]:

@@ -110,29 +110,27 @@ class WaitEstimate:
     alpha: float = 0.25
     segments_per_s: float | None = None
     seconds_per_call: float | None = None
-    finish_s: float = 0.0  # second stages run on the finisher (0 until one is)
+    finish_s: float | None = None  # second stages run on the finisher (None: none has been)
+
+    def _smooth(self, old: float | None, new: float) -> float:
+        return new if old is None else self.alpha * new + (1 - self.alpha) * old
 
     def observe(self, segments: int, seconds: float) -> None:
+        """A batch's time on the model thread."""
         seconds = max(seconds, 1e-6)
-        rate = segments / seconds
-        if self.segments_per_s is None or self.seconds_per_call is None:
-            self.segments_per_s, self.seconds_per_call = rate, seconds
-            return
-        a = self.alpha
-        self.segments_per_s = a * rate + (1 - a) * self.segments_per_s
-        self.seconds_per_call = a * seconds + (1 - a) * self.seconds_per_call
+        self.segments_per_s = self._smooth(self.segments_per_s, segments / seconds)
+        self.seconds_per_call = self._smooth(self.seconds_per_call, seconds)
 
     def observe_finish(self, seconds: float) -> None:
         """A second stage the finisher ran (the model thread's pace, `observe`, excludes it)."""
-        self.finish_s = seconds if self.finish_s == 0.0 else (
-            self.alpha * seconds + (1 - self.alpha) * self.finish_s
-        )
+        self.finish_s = self._smooth(self.finish_s, seconds)
 
     def wait_s(self, queued: int, max_batch: int, delay_s: float) -> float | None:
         if self.segments_per_s is None or self.seconds_per_call is None:
             return None  # nothing measured yet: admit
         calls = 1 + -(-queued // max_batch)  # the call in progress, then full batches
-        return max(queued / self.segments_per_s, calls * self.seconds_per_call) + delay_s + self.finish_s
+        pace = max(queued / self.segments_per_s, calls * self.seconds_per_call)
+        return pace + delay_s + (self.finish_s or 0.0)
 
 
 class Batcher:
@@ -467,13 +465,15 @@ class Batcher:
             log.exception("model call failed for a batch of %d segments", len(live))
         if callable(stage) and self._depth > 0:  # a two-stage scorer with work waiting: the
             self._hand_over(live, stage, time.perf_counter() - t0)  # finisher decodes while the
-            with self._lock:  # next batch computes. Admission's estimate gets the model thread's
-                # time for this batch (its first stage and any wait for the finisher): batches
-                # follow each other at that pace, not at both stages' sum
-                self.wait_estimate.observe(len(live), time.perf_counter() - t0)
-            return
-        results, error = self._outcome(live, stage)  # a second stage with nothing to overlap: here
-        self._complete(live, results, error, time.perf_counter() - t0)
+            busy_s = time.perf_counter() - t0  # next batch computes
+        else:
+            results, error = self._outcome(live, stage)  # a second stage with nothing to overlap: here
+            busy_s = time.perf_counter() - t0
+            self._complete(live, results, error, busy_s)
+        with self._lock:  # admission's estimate: the model thread's time for the batch (with a
+            # handed-over second stage, its first stage and any wait for the finisher), the pace
+            # batches follow each other at
+            self.wait_estimate.observe(len(live), busy_s)
 
     @staticmethod
     def _outcome(live: list[Job], stage: Any) -> tuple[Sequence[Any], Exception | None]:
@@ -515,8 +515,7 @@ class Batcher:
 
     def _complete(self, live: list[Job], results: Sequence[Any], error: Exception | None,
                   compute_s: float, finish_s: float | None = None) -> None:
-        """`finish_s`: a handed-over second stage's time (the wait estimate has the model thread's
-        time for the batch already)."""
+        """`finish_s`: a handed-over second stage's time, for the wait estimate."""
         with self._lock:
             self._end_compute(live)
             try:
@@ -555,9 +554,7 @@ class Batcher:
         """(lock held) Counters, the wait estimate and the batch metrics (real and padded agent rows)."""
         self.batches_run += 1
         self.segments_computed += len(live)
-        if finish_s is None:
-            self.wait_estimate.observe(len(live), compute_s)
-        else:
+        if finish_s is not None:  # (the model thread's time is observed by _compute_batch)
             self.wait_estimate.observe_finish(finish_s)
         self.metrics.compute_seconds.observe(compute_s)
         self.metrics.batch_segments.observe(len(live))

@@ -4,11 +4,12 @@ and does not hold a lone request back; served results are unchanged by batching.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 
 import numpy as np
 import pytest
-from service_support import build_test_model, make_segment
+from service_support import assert_same_results, build_test_model, make_segment
 
 from service.batcher import Batcher, BatchPolicy
 from service.config import load_service_config
@@ -154,19 +155,26 @@ def core(tmp_path_factory):
     return ScoringCore(cfg, runtime, Metrics())
 
 
-def test_grouped_batches_score_like_one_segment_at_a_time(core):
-    segs = [make_segment(f"g{i}", n_agents=n, seed=i) for i, n in enumerate([1, 7, 2, 5, 3, 8, 4])]
-    prepared = [core.prepare(s) for s in segs]
+def _serve(core, requests: list[list], return_exceptions: bool = False) -> tuple[list, bool]:
+    """Every request (prepared segments) through `core.score` at once on its started batcher, then
+    the drain: (each request's scored segments, or its exception; whether the drain finished)."""
 
     async def main():
         core.batcher.start()
         core.ready = True
-        scored = await core.score(prepared, time.perf_counter() + 30)
+        deadline = time.perf_counter() + 30
+        out = await asyncio.gather(*(core.score(r, deadline) for r in requests),
+                                   return_exceptions=return_exceptions)
         core.batcher.close()
-        await core.batcher.drained(5)
-        return scored
+        return list(out), await core.batcher.drained(5)
 
-    scored = asyncio.run(main())
+    return asyncio.run(main())
+
+
+def test_grouped_batches_score_like_one_segment_at_a_time(core):
+    segs = [make_segment(f"g{i}", n_agents=n, seed=i) for i, n in enumerate([1, 7, 2, 5, 3, 8, 4])]
+    prepared = [core.prepare(s) for s in segs]
+    (scored,), _ = _serve(core, [prepared])
     assert core.batcher.batches_run >= 2  # two agent buckets at least
     for s, (seg, _) in zip(scored, prepared, strict=True):
         want = core.runtime.score([seg], core.top_k)[0]
@@ -470,10 +478,6 @@ def test_split_for_overlap_leaves_half_for_the_next_batch_while_nothing_is_decod
 def test_decode_overlap_decodes_on_the_finisher_with_the_same_results(core):
     """--decode-overlap: a batch's decoding runs on the batcher's finisher thread while the next
     batch computes; the results are those of the one-stage call, bit for bit."""
-    import dataclasses
-
-    from service_support import assert_same_results
-
     prepared = [core.prepare(make_segment(f"o{i}", n_agents=3 + i % 4, seed=i)) for i in range(12)]
     segs = [seg for seg, _ in prepared]
     first = core.runtime.score_in_stages(segs[:4], core.top_k)
@@ -485,16 +489,8 @@ def test_decode_overlap_decodes_on_the_finisher_with_the_same_results(core):
     def serve(overlap: str):
         cfg = dataclasses.replace(core.cfg, decode_overlap=overlap, max_batch_segments=2)
         other = ScoringCore(cfg, core.runtime, Metrics())
-
-        async def main():
-            other.batcher.start()
-            other.ready = True
-            scored = await other.score(prepared, time.perf_counter() + 30)
-            other.batcher.close()
-            await other.batcher.drained(5)
-            return [s.result for s in scored]
-
-        return other, asyncio.run(main())
+        (scored,), _ = _serve(other, [prepared])
+        return other, [s.result for s in scored]
 
     on, with_overlap = serve("on")
     off, without = serve("off")
@@ -508,8 +504,6 @@ def test_decode_overlap_decodes_on_the_finisher_with_the_same_results(core):
 def test_a_failing_decode_under_overlap_fails_its_batch_only(core, monkeypatch):
     """--decode-overlap with the real runtime: a batch whose decoding raises on the finisher is
     answered ComputeFailed; the batches around it are answered with their results."""
-    import dataclasses
-
     from service.errors import ComputeFailed
 
     prepared = [core.prepare(make_segment(f"f{i}", n_agents=3, seed=i)) for i in range(8)]
@@ -523,20 +517,11 @@ def test_a_failing_decode_under_overlap_fails_its_batch_only(core, monkeypatch):
     monkeypatch.setattr(core.runtime, "decode", decode)
     cfg = dataclasses.replace(core.cfg, decode_overlap="on", max_batch_segments=2)
     other = ScoringCore(cfg, core.runtime, Metrics())
-
-    async def main():
-        other.batcher.start()
-        other.ready = True
-        deadline = time.perf_counter() + 30
-        out = await asyncio.gather(*(other.score_one(p, deadline) for p in prepared), return_exceptions=True)
-        other.batcher.close()
-        assert await other.batcher.drained(5)
-        return out
-
-    out = asyncio.run(main())
+    out, drained = _serve(other, [[p] for p in prepared], return_exceptions=True)
+    assert drained
     assert other.batcher._finisher is not None
     failed = {p[0].id for p, o in zip(prepared, out, strict=True) if isinstance(o, ComputeFailed)}
     assert "f2" in failed and len(failed) <= 2  # f2's batch of at most two
     for p, o in zip(prepared, out, strict=True):
         if p[0].id not in failed:
-            assert o.result["id"] == p[0].id
+            assert o[0].result["id"] == p[0].id
